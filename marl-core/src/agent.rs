@@ -1,0 +1,393 @@
+//! One networked agent as a sans-IO state machine: the runtime feeds it events, it
+//! returns what to send. The simulator and the agent daemon drive exactly this type.
+//!
+//! ## One round, as the agent sees it
+//! Observation `k` carries `(s_k, a_k, m_k, s_{k+1})` plus the agent's private `r_{k+1}`.
+//! 1. [`Agent::observe`]: if the agent holds transition `k-1` it now has `a_k`, so it runs the
+//!    TD step (9)(6)(7) and the actor step (10) with `w_t` and returns [`Gossip`] (its `wt`).
+//! 2. [`Agent::mix`]: consensus (8) over the neighbours heard this round.
+//! 3. [`Agent::act`]: samples `a_{k+1} ~ pi_theta(s_{k+1})` from its exploration stream.
+//!
+//! Round 0 is bootstrapping: [`Agent::start`] with `s_0`, then [`Agent::act`]. The first
+//! observation only fills the memory (no transition is complete yet), so there is no
+//! gossip in round 0. Learning step `t = k - 1` uses stepsizes `beta(t)`.
+
+use std::sync::Arc;
+
+use nalgebra::DVector;
+use thiserror::Error;
+
+use crate::config::ActorKind;
+use crate::consensus::{self, Heard};
+use crate::critic::CriticPoint;
+use crate::env::POLICY_FEATURES;
+use crate::model::Model;
+use crate::policy::{self, Theta};
+use crate::rng::{self, Stream, StreamRng};
+use crate::topology::Graph;
+
+/// What the plant announces after applying joint action `a_k` in state `s_k`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Observation {
+    /// Round `k`.
+    pub round: u64,
+    /// State `s_k` the action was applied in.
+    pub s: f64,
+    /// Joint action `a_k`.
+    pub actions: Vec<f64>,
+    /// Policy means `m_k[j] = eta_j(s_k)` of the policies that drew `a_k`.
+    pub means: Vec<f64>,
+    /// Next state `s_{k+1}`.
+    pub s_next: f64,
+}
+
+/// An agent's action for one round, published with its policy mean.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Action {
+    /// Sampled action `a_i`.
+    pub a: f64,
+    /// Policy mean `eta_i(s)` it was drawn around.
+    pub eta: f64,
+}
+
+/// The gossip an agent sends to its neighbours after learning in round `round`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Gossip {
+    /// Round the vector belongs to.
+    pub round: u64,
+    /// The agent's intended degree this round (Metropolis weights need it).
+    pub degree: usize,
+    /// `wt_i`, the critic after the local TD step.
+    pub wt: DVector<f64>,
+}
+
+/// A neighbour's gossip as received.
+#[derive(Clone, Copy, Debug)]
+pub struct Received<'a> {
+    /// Sender id.
+    pub id: usize,
+    /// Round it was tagged with.
+    pub round: u64,
+    /// Announced degree.
+    pub degree: usize,
+    /// Its `wt`.
+    pub wt: &'a DVector<f64>,
+}
+
+/// What one consensus step did.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MixReport {
+    /// Row `c(i, ·)` used, ascending ids, self included.
+    pub weights: Vec<(usize, f64)>,
+    /// Intended neighbours whose gossip was missing (so `N_i(t)` lost them).
+    pub missing: Vec<usize>,
+    /// Received vectors not mixed: not an intended neighbour, wrong round or wrong size.
+    pub ignored: usize,
+}
+
+/// Why the agent refused an event.
+#[derive(Debug, Error, PartialEq)]
+pub enum AgentError {
+    /// `act` before the agent knows a state, `observe` for another state than it acted in.
+    #[error("out of sequence: {0}")]
+    OutOfSequence(&'static str),
+    /// The observation does not have one entry per agent.
+    #[error("observation has {got} actions/means, expected {expected}")]
+    BadObservation {
+        /// Entries found.
+        got: usize,
+        /// Agents in the run.
+        expected: usize,
+    },
+    /// The critic or the TD error left the finite numbers: the run diverged.
+    #[error("diverged at learning step {0}: non-finite critic")]
+    Diverged(u64),
+}
+
+#[derive(Clone, Debug)]
+struct Memory {
+    point: Arc<CriticPoint>,
+    a_i: f64,
+    reward: f64,
+}
+
+#[derive(Clone, Debug)]
+struct Pending {
+    round: u64,
+    wt: DVector<f64>,
+    intended: Vec<usize>,
+    degree: usize,
+}
+
+/// Result of one TD step (shared with the centralized baseline).
+pub(crate) struct TdStep {
+    pub delta: f64,
+    pub wt: DVector<f64>,
+    pub mu: f64,
+}
+
+/// TD step (9), (6), (7) at learning step `t`.
+pub(crate) fn td_step(
+    model: &Model,
+    t: u64,
+    w: &DVector<f64>,
+    mu: f64,
+    r: f64,
+    now: &CriticPoint,
+    next: &CriticPoint,
+) -> TdStep {
+    let beta = model.cfg.beta_w(t);
+    let delta = r - mu + next.q(w) - now.q(w);
+    let mu = (1.0 - beta) * mu + beta * r;
+    let mut wt = w.clone();
+    wt.axpy(beta * delta, &now.phi, 1.0);
+    TdStep { delta, wt, mu }
+}
+
+/// Actor step (10) for agent `i` at learning step `t`, with the pre-consensus critic `w`.
+pub(crate) fn actor_step(
+    model: &Model,
+    t: u64,
+    i: usize,
+    theta: &mut Theta,
+    now: &CriticPoint,
+    a_i: f64,
+    delta: f64,
+    w: &DVector<f64>,
+) {
+    let cfg = &model.cfg;
+    let beta = cfg.beta_theta(t);
+    let psi = policy::psi(&model.env, i, now.s);
+    let eta = policy::mean(theta, &psi);
+    match cfg.actor {
+        ActorKind::Epg => {
+            let g = now.dq_da(i, eta, w, cfg.sigma);
+            for (th, p) in theta.iter_mut().zip(&psi) {
+                *th += beta * g * p;
+            }
+        }
+        ActorKind::Spg => {
+            let g = delta * (a_i - eta) / (cfg.sigma * cfg.sigma);
+            for (th, p) in theta.iter_mut().zip(&psi) {
+                *th += beta * g * p;
+            }
+        }
+        ActorKind::Natural => {
+            let block = w.rows(i * POLICY_FEATURES, POLICY_FEATURES);
+            for (th, wb) in theta.iter_mut().zip(block.iter()) {
+                *th += beta * wb;
+            }
+        }
+    }
+    policy::project(theta, cfg.theta_max);
+}
+
+/// One agent of the networked actor-critic.
+#[derive(Clone, Debug)]
+pub struct Agent {
+    id: usize,
+    model: Arc<Model>,
+    theta: Theta,
+    w: DVector<f64>,
+    mu: f64,
+    /// Learning steps done (the stepsize index t).
+    t: u64,
+    rng: StreamRng,
+    /// State the next action is drawn in (`s_{k+1}` after observation k).
+    s_now: Option<f64>,
+    /// Transition awaiting its next joint action.
+    prev: Option<Memory>,
+    /// Local update awaiting consensus.
+    pending: Option<Pending>,
+    last_td: f64,
+}
+
+impl Agent {
+    /// Agent `id` of `model` with `theta = 0`, `w = 0`, `mu = 0`, fresh exploration stream.
+    pub fn new(model: Arc<Model>, id: usize) -> Self {
+        assert!(id < model.cfg.n, "agent id {id} out of range");
+        let rng = rng::stream(model.cfg.seed, Stream::Exploration(id));
+        let w = DVector::zeros(model.k);
+        Self {
+            id,
+            model,
+            theta: [0.0; POLICY_FEATURES],
+            w,
+            mu: 0.0,
+            t: 0,
+            rng,
+            s_now: None,
+            prev: None,
+            pending: None,
+            last_td: 0.0,
+        }
+    }
+
+    /// Round 0: the initial state `s_0`.
+    pub fn start(&mut self, s0: f64) {
+        self.s_now = Some(s0);
+        self.prev = None;
+        self.pending = None;
+    }
+
+    /// Samples this round's action at the current state (one draw of the exploration stream).
+    pub fn act(&mut self) -> Result<Action, AgentError> {
+        let s = self
+            .s_now
+            .ok_or(AgentError::OutOfSequence("act before any state is known"))?;
+        let eta = policy::mean(&self.theta, &policy::psi(&self.model.env, self.id, s));
+        Ok(Action {
+            a: policy::sample(eta, self.model.cfg.sigma, &mut self.rng),
+            eta,
+        })
+    }
+
+    /// Observation `obs` with this agent's private reward `r_{k+1}`; `point` must be
+    /// `model.point(obs.s, &obs.actions, &obs.means)` and `intended` the intended graph of
+    /// `obs.round`. Returns the gossip to send when a transition completed.
+    pub fn observe(
+        &mut self,
+        obs: &Observation,
+        reward: f64,
+        point: Arc<CriticPoint>,
+        intended: &Graph,
+    ) -> Result<Option<Gossip>, AgentError> {
+        let n = self.model.cfg.n;
+        if obs.actions.len() != n || obs.means.len() != n {
+            return Err(AgentError::BadObservation {
+                got: obs.actions.len().min(obs.means.len()),
+                expected: n,
+            });
+        }
+        if self.s_now.is_some_and(|s| s.to_bits() != obs.s.to_bits()) {
+            return Err(AgentError::OutOfSequence(
+                "observation for another state than the one acted in",
+            ));
+        }
+        let mut gossip = None;
+        if let Some(prev) = self.prev.take() {
+            let t = self.t;
+            let td = td_step(
+                &self.model,
+                t,
+                &self.w,
+                self.mu,
+                prev.reward,
+                &prev.point,
+                &point,
+            );
+            if !td.delta.is_finite() || !td.wt.iter().all(|x| x.is_finite()) {
+                return Err(AgentError::Diverged(t));
+            }
+            actor_step(
+                &self.model,
+                t,
+                self.id,
+                &mut self.theta,
+                &prev.point,
+                prev.a_i,
+                td.delta,
+                &self.w,
+            );
+            self.mu = td.mu;
+            self.last_td = td.delta;
+            self.t += 1;
+            let intended = intended.neighbours(self.id).to_vec();
+            let degree = intended.len();
+            gossip = Some(Gossip {
+                round: obs.round,
+                degree,
+                wt: td.wt.clone(),
+            });
+            self.pending = Some(Pending {
+                round: obs.round,
+                wt: td.wt,
+                intended,
+                degree,
+            });
+        }
+        self.prev = Some(Memory {
+            point,
+            a_i: obs.actions[self.id],
+            reward,
+        });
+        self.s_now = Some(obs.s_next);
+        Ok(gossip)
+    }
+
+    /// Consensus (8) over what was received this round. `N_i(t)` = intended neighbours ∩
+    /// senders whose gossip for this round arrived; anything else is ignored, never mixed.
+    /// Without a pending local update (round 0) there is nothing to mix: `Ok(None)`.
+    pub fn mix(&mut self, received: &[Received<'_>]) -> Option<MixReport> {
+        let pending = self.pending.take()?;
+        let mut used: Vec<Received<'_>> = Vec::with_capacity(pending.intended.len());
+        let mut ignored = 0;
+        for r in received {
+            let ok = r.round == pending.round
+                && r.wt.len() == self.model.k
+                && pending.intended.binary_search(&r.id).is_ok()
+                && !used.iter().any(|u| u.id == r.id);
+            if ok { used.push(*r) } else { ignored += 1 }
+        }
+        used.sort_unstable_by_key(|r| r.id);
+        let heard: Vec<Heard> = used
+            .iter()
+            .map(|r| Heard {
+                id: r.id,
+                degree: r.degree,
+            })
+            .collect();
+        let missing = pending
+            .intended
+            .iter()
+            .copied()
+            .filter(|j| heard.binary_search_by_key(j, |h| h.id).is_err())
+            .collect();
+        let row = consensus::weights(self.model.cfg.weights, self.id, pending.degree, &heard);
+        let me = self.id;
+        self.w = consensus::mix(&row, |j| {
+            if j == me {
+                &pending.wt
+            } else {
+                used.iter()
+                    .find(|r| r.id == j)
+                    .map(|r| r.wt)
+                    .expect("row built from used")
+            }
+        });
+        Some(MixReport {
+            weights: row,
+            missing,
+            ignored,
+        })
+    }
+
+    /// Agent id.
+    pub fn id(&self) -> usize {
+        self.id
+    }
+    /// Policy parameters `theta_i`.
+    pub fn theta(&self) -> &Theta {
+        &self.theta
+    }
+    /// Critic parameters `w_i` (after the last consensus step).
+    pub fn w(&self) -> &DVector<f64> {
+        &self.w
+    }
+    /// Local average-reward estimate `mu_i`.
+    pub fn mu(&self) -> f64 {
+        self.mu
+    }
+    /// Learning steps done.
+    pub fn steps(&self) -> u64 {
+        self.t
+    }
+    /// TD error of the last learning step.
+    pub fn last_td_error(&self) -> f64 {
+        self.last_td
+    }
+    /// The model the agent runs.
+    pub fn model(&self) -> &Arc<Model> {
+        &self.model
+    }
+}

@@ -1,0 +1,177 @@
+//! Consensus step (8): weights computed locally from neighbour counts, and the mix.
+//!
+//! Agent i knows only who it heard from this round (`N_i(t)`) and, for Metropolis, the
+//! degree each of them announced in its gossip message. Rows sum to 1 and are zero off
+//! the graph by construction; both are asserted. Sums run in ascending agent-id order so
+//! that runs are bit-reproducible across processes.
+
+use nalgebra::DVector;
+
+use crate::config::WeightRule;
+
+/// What agent i knows about one neighbour it heard from this round.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Heard {
+    /// Neighbour id.
+    pub id: usize,
+    /// The degree the neighbour announced (its intended degree this round).
+    pub degree: usize,
+}
+
+/// Row i of `C_t`: `(j, c(i,j))` for `j ∈ N_i(t) ∪ {i}`, ascending in `j`.
+///
+/// `heard` must be sorted by id, without duplicates and without `me`. `my_degree` is
+/// agent i's intended degree this round (Metropolis uses it; `uniform` uses `|heard|`).
+pub fn weights(
+    rule: WeightRule,
+    me: usize,
+    my_degree: usize,
+    heard: &[Heard],
+) -> Vec<(usize, f64)> {
+    assert!(
+        heard.windows(2).all(|w| w[0].id < w[1].id),
+        "neighbours sorted and distinct"
+    );
+    assert!(heard.iter().all(|h| h.id != me), "self is not a neighbour");
+    let mut row = Vec::with_capacity(heard.len() + 1);
+    match rule {
+        WeightRule::Uniform => {
+            let c = 1.0 / (1 + heard.len()) as f64;
+            row.extend(heard.iter().map(|h| (h.id, c)));
+            row.push((me, c));
+        }
+        WeightRule::Metropolis => {
+            let mut off = 0.0;
+            for h in heard {
+                let c = 1.0 / (1 + my_degree.max(h.degree)) as f64;
+                off += c;
+                row.push((h.id, c));
+            }
+            row.push((me, 1.0 - off));
+        }
+    }
+    row.sort_unstable_by_key(|(j, _)| *j);
+    let sum: f64 = row.iter().map(|(_, c)| c).sum();
+    assert!((sum - 1.0).abs() < 1e-12, "row sums to {sum}");
+    assert!(
+        row.iter().all(|(_, c)| *c > 0.0 && c.is_finite()),
+        "weights positive on the graph"
+    );
+    row
+}
+
+/// `sum_j c(i,j) * wt_j` over `row`, ascending in `j`; `vector(j)` yields `wt_j`.
+pub fn mix<'a>(
+    row: &[(usize, f64)],
+    mut vector: impl FnMut(usize) -> &'a DVector<f64>,
+) -> DVector<f64> {
+    let (first, rest) = row.split_first().expect("row holds at least self");
+    let mut out = vector(first.0) * first.1;
+    for &(j, c) in rest {
+        out.axpy(c, vector(j), 1.0);
+    }
+    out
+}
+
+/// Disagreement `sqrt(1/N * sum_i ||w_i - mean w||^2)` (CHAOS.md) and `max_i ||w_i - mean w||`.
+pub fn disagreement(ws: &[&DVector<f64>]) -> (f64, f64) {
+    let n = ws.len() as f64;
+    let mut mean = ws[0].clone() * 0.0;
+    for w in ws {
+        mean += *w;
+    }
+    mean /= n;
+    let dists: Vec<f64> = ws.iter().map(|w| (*w - &mean).norm()).collect();
+    let rms = (dists.iter().map(|d| d * d).sum::<f64>() / n).sqrt();
+    (rms, dists.iter().cloned().fold(0.0, f64::max))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::TopologySpec;
+    use crate::topology::{Graph, Topology};
+
+    fn matrix(rule: WeightRule, g: &Graph) -> Vec<Vec<f64>> {
+        let n = g.n();
+        (0..n)
+            .map(|i| {
+                let heard: Vec<Heard> = g
+                    .neighbours(i)
+                    .iter()
+                    .map(|&j| Heard {
+                        id: j,
+                        degree: g.neighbours(j).len(),
+                    })
+                    .collect();
+                let mut row = vec![0.0; n];
+                for (j, c) in weights(rule, i, g.neighbours(i).len(), &heard) {
+                    row[j] = c;
+                }
+                row
+            })
+            .collect()
+    }
+
+    #[test]
+    fn weights_are_row_stochastic_and_zero_off_the_graph() {
+        let t = Topology::new(12, 3, &TopologySpec::Random);
+        for round in 0..20 {
+            let g = t.graph(round);
+            for rule in [WeightRule::Uniform, WeightRule::Metropolis] {
+                let c = matrix(rule, &g);
+                for i in 0..12 {
+                    assert!((c[i].iter().sum::<f64>() - 1.0).abs() < 1e-12);
+                    for j in 0..12 {
+                        if i != j && !g.has_edge(i, j) {
+                            assert_eq!(c[i][j], 0.0, "{rule} c({i},{j}) off the graph");
+                        }
+                        assert!(c[i][j] >= 0.0);
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn metropolis_weights_are_symmetric_on_a_symmetric_graph() {
+        let g = Topology::new(15, 8, &TopologySpec::Random).graph(4);
+        let c = matrix(WeightRule::Metropolis, &g);
+        for i in 0..15 {
+            for j in 0..15 {
+                assert_eq!(c[i][j], c[j][i]);
+            }
+        }
+        // Uniform is row- but in general not column-stochastic: say so with a graph that shows it.
+        let star = Graph::from_edges(4, [(0, 1), (0, 2), (0, 3)]);
+        let u = matrix(WeightRule::Uniform, &star);
+        assert_ne!(u[0][1], u[1][0]);
+    }
+
+    #[test]
+    fn repeated_mixing_on_a_connected_graph_converges_to_the_average() {
+        let g = Topology::new(10, 2, &TopologySpec::Ring).graph(0);
+        assert!(g.is_connected());
+        let mut ws: Vec<DVector<f64>> = (0..10)
+            .map(|i| DVector::from_vec(vec![i as f64, (i * i) as f64, -3.0]))
+            .collect();
+        let average = ws.iter().fold(DVector::zeros(3), |acc, w| acc + w) / 10.0;
+        for _ in 0..2000 {
+            ws = (0..10)
+                .map(|i| {
+                    let heard: Vec<Heard> = g
+                        .neighbours(i)
+                        .iter()
+                        .map(|&j| Heard { id: j, degree: 2 })
+                        .collect();
+                    mix(&weights(WeightRule::Metropolis, i, 2, &heard), |j| &ws[j])
+                })
+                .collect();
+        }
+        for w in &ws {
+            assert!((w - &average).norm() < 1e-9, "{w} vs {average}");
+        }
+        let refs: Vec<&DVector<f64>> = ws.iter().collect();
+        assert!(disagreement(&refs).0 < 1e-9);
+    }
+}

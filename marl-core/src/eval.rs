@@ -1,0 +1,300 @@
+//! Quality anchors of a run: Monte-Carlo `J(theta)` with fixed evaluation seeds, and a
+//! direct search for the best linear policy of an environment.
+//!
+//! `J(theta)` is the long-run average of the expected averaged reward `R̄(s, a)` under the
+//! stochastic policy `pi_theta` (exploration noise included), estimated by `rollouts`
+//! rollouts of [`Stream::Evaluation(k)`](crate::rng::Stream::Evaluation) after a burn-in.
+//! Every policy is evaluated on the same noise (common random numbers), so differences
+//! between policies are measured with much less variance than the values themselves.
+//! Draw order per rollout: `s0 ~ N(0,1)`; per step one `N(0,1)` per agent (actions), then `xi`.
+
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+
+use crate::env::{Environment, POLICY_FEATURES};
+use crate::features::{rbf, rbf_ds};
+use crate::policy::{self, Theta};
+use crate::rng::{self, Stream, StreamRng};
+
+/// How `J(theta)` is estimated.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalSpec {
+    /// Independent rollouts (stream `Evaluation(0..rollouts)`).
+    pub rollouts: u64,
+    /// Steps averaged per rollout, after the burn-in.
+    pub steps: usize,
+    /// Steps discarded at the start of each rollout.
+    pub burn_in: usize,
+}
+
+impl Default for EvalSpec {
+    fn default() -> Self {
+        Self {
+            rollouts: 16,
+            steps: 2000,
+            burn_in: 200,
+        }
+    }
+}
+
+/// Monte-Carlo estimate of `J(theta)` for the joint policy `thetas` (one per agent).
+pub fn evaluate(env: &Environment, sigma: f64, seed: u64, thetas: &[Theta], spec: EvalSpec) -> f64 {
+    assert_eq!(thetas.len(), env.n);
+    let mut total = 0.0;
+    let mut a = vec![0.0; env.n];
+    for k in 0..spec.rollouts {
+        let mut rng = rng::stream(seed, Stream::Evaluation(k));
+        let mut s: f64 = StandardNormal.sample(&mut rng);
+        let mut sum = 0.0;
+        for step in 0..spec.burn_in + spec.steps {
+            for i in 0..env.n {
+                let eta = policy::mean(&thetas[i], &policy::psi(env, i, s));
+                a[i] = policy::sample(eta, sigma, &mut rng);
+            }
+            if step >= spec.burn_in {
+                sum += env.mean_reward(s, &a);
+            }
+            let xi: f64 = StandardNormal.sample(&mut rng);
+            s = env.drift(s, &a) + env.noise_scale() * xi;
+        }
+        total += sum / spec.steps as f64;
+    }
+    total / spec.rollouts as f64
+}
+
+/// How the direct search runs.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SearchSpec {
+    /// Gradient iterations.
+    pub iterations: usize,
+    /// Adam learning rate.
+    pub learning_rate: f64,
+    /// Rollouts per gradient (stream `Search`, the same every iteration).
+    pub rollouts: usize,
+    /// Steps per rollout after the burn-in.
+    pub steps: usize,
+    /// Burn-in steps.
+    pub burn_in: usize,
+}
+
+impl Default for SearchSpec {
+    fn default() -> Self {
+        Self {
+            iterations: 300,
+            learning_rate: 0.05,
+            rollouts: 8,
+            steps: 600,
+            burn_in: 100,
+        }
+    }
+}
+
+/// Pathwise (reparameterised) gradient of the common-random-numbers estimate of `J`
+/// with respect to every theta, by forward-mode differentiation through the dynamics.
+/// Returns `(J estimate, gradient)`, the gradient flattened agent-major.
+fn pathwise_gradient(
+    env: &Environment,
+    sigma: f64,
+    thetas: &[Theta],
+    noise: &[Vec<f64>],
+    spec: SearchSpec,
+) -> (f64, Vec<f64>) {
+    let n = env.n;
+    let dim = n * POLICY_FEATURES;
+    let sign = env.reward.factor();
+    let ks_sum: f64 = env.k.iter().map(|k| k[2]).sum();
+    let mut grad = vec![0.0; dim];
+    let mut value = 0.0;
+    let per_step = n + 1;
+    for rollout in noise {
+        let mut s = rollout[0];
+        let mut ds = vec![0.0; dim];
+        for step in 0..spec.burn_in + spec.steps {
+            let z = &rollout[1 + step * per_step..1 + (step + 1) * per_step];
+            let counted = step >= spec.burn_in;
+            let mut psis: Vec<Theta> = Vec::with_capacity(n);
+            let (mut r_coeff_s, mut s_coeff, mut drift_a, mut reward) = (0.0, 0.0, 0.0, 0.0);
+            let mut r_direct = vec![0.0; n];
+            let mut b_direct = vec![0.0; n];
+            for i in 0..n {
+                let c = &env.policy_centres[i];
+                let psi: Theta = std::array::from_fn(|m| rbf(s, c[m]));
+                let deta: f64 = (0..POLICY_FEATURES)
+                    .map(|m| thetas[i][m] * rbf_ds(s, c[m]))
+                    .sum();
+                let a = policy::mean(&thetas[i], &psi) + sigma * z[i];
+                let [k0, ka, ks] = env.k[i];
+                reward += k0 + ka * a * a + ks * s * s;
+                r_direct[i] = 2.0 * ka * a;
+                r_coeff_s += 2.0 * ka * a * deta;
+                b_direct[i] = env.b[i];
+                s_coeff += env.b[i] * deta;
+                drift_a += env.b[i] * a;
+                psis.push(psi);
+            }
+            if counted {
+                value += sign * reward / n as f64;
+                let scale = sign / n as f64;
+                let coeff_ds = r_coeff_s + 2.0 * ks_sum * s;
+                for i in 0..n {
+                    for m in 0..POLICY_FEATURES {
+                        let idx = i * POLICY_FEATURES + m;
+                        grad[idx] += scale * (r_direct[i] * psis[i][m] + coeff_ds * ds[idx]);
+                    }
+                }
+            }
+            let alpha = env.phi * s.signum() + s_coeff;
+            for i in 0..n {
+                for m in 0..POLICY_FEATURES {
+                    let idx = i * POLICY_FEATURES + m;
+                    ds[idx] = alpha * ds[idx] + b_direct[i] * psis[i][m];
+                }
+            }
+            s = env.phi * s.abs() + drift_a + env.noise_scale() * z[n];
+        }
+    }
+    let count = (noise.len() * spec.steps) as f64;
+    (value / count, grad.into_iter().map(|g| g / count).collect())
+}
+
+/// Result of the direct search.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SearchResult {
+    /// The best policy found (one theta per agent).
+    pub thetas: Vec<Theta>,
+    /// Its J on the search noise (not the evaluation noise).
+    pub j_search: f64,
+}
+
+/// Direct search for the best linear policy: Adam ascent on the common-random-numbers
+/// estimate of J (rollouts from [`Stream::Search`] of `seed`), with the box projection.
+pub fn best_linear_policy(
+    env: &Environment,
+    sigma: f64,
+    theta_max: f64,
+    seed: u64,
+    spec: SearchSpec,
+) -> SearchResult {
+    let n = env.n;
+    let mut rng: StreamRng = rng::stream(seed, Stream::Search);
+    let len = 1 + (spec.burn_in + spec.steps) * (n + 1);
+    let noise: Vec<Vec<f64>> = (0..spec.rollouts)
+        .map(|_| (0..len).map(|_| StandardNormal.sample(&mut rng)).collect())
+        .collect();
+    let dim = n * POLICY_FEATURES;
+    let mut thetas = vec![[0.0; POLICY_FEATURES]; n];
+    let (mut m1, mut m2) = (vec![0.0; dim], vec![0.0; dim]);
+    let (b1, b2, eps) = (0.9, 0.999, 1e-8);
+    let mut best = (f64::NEG_INFINITY, thetas.clone());
+    for it in 1..=spec.iterations {
+        let (j, g) = pathwise_gradient(env, sigma, &thetas, &noise, spec);
+        if j > best.0 {
+            best = (j, thetas.clone());
+        }
+        for idx in 0..dim {
+            if !g[idx].is_finite() {
+                continue;
+            }
+            m1[idx] = b1 * m1[idx] + (1.0 - b1) * g[idx];
+            m2[idx] = b2 * m2[idx] + (1.0 - b2) * g[idx] * g[idx];
+            let mh = m1[idx] / (1.0 - b1.powi(it as i32));
+            let vh = m2[idx] / (1.0 - b2.powi(it as i32));
+            let th = &mut thetas[idx / POLICY_FEATURES][idx % POLICY_FEATURES];
+            *th = (*th + spec.learning_rate * mh / (vh.sqrt() + eps)).clamp(-theta_max, theta_max);
+        }
+    }
+    let (j, _) = pathwise_gradient(env, sigma, &thetas, &noise, spec);
+    if j > best.0 {
+        best = (j, thetas);
+    }
+    SearchResult {
+        thetas: best.1,
+        j_search: best.0,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::RunConfig;
+
+    #[test]
+    fn evaluation_is_deterministic_and_pathwise_gradient_matches_finite_differences() {
+        let cfg = RunConfig {
+            n: 3,
+            ..RunConfig::default()
+        };
+        let env = Environment::draw(&cfg);
+        let thetas = vec![[0.3, -0.2, 0.1, 0.0, -0.5]; 3];
+        let spec = EvalSpec {
+            rollouts: 2,
+            steps: 200,
+            burn_in: 20,
+        };
+        assert_eq!(
+            evaluate(&env, 0.1, 1, &thetas, spec),
+            evaluate(&env, 0.1, 1, &thetas, spec)
+        );
+        let search = SearchSpec {
+            rollouts: 2,
+            steps: 50,
+            burn_in: 5,
+            ..SearchSpec::default()
+        };
+        let mut rng = rng::stream(4, Stream::Search);
+        let noise: Vec<Vec<f64>> = (0..2)
+            .map(|_| {
+                (0..1 + 55 * 4)
+                    .map(|_| StandardNormal.sample(&mut rng))
+                    .collect()
+            })
+            .collect();
+        let (_, g) = pathwise_gradient(&env, 0.1, &thetas, &noise, search);
+        let h = 1e-6;
+        for idx in [0, 4, 7, 13] {
+            let mut plus = thetas.clone();
+            plus[idx / 5][idx % 5] += h;
+            let mut minus = thetas.clone();
+            minus[idx / 5][idx % 5] -= h;
+            let fd = (pathwise_gradient(&env, 0.1, &plus, &noise, search).0
+                - pathwise_gradient(&env, 0.1, &minus, &noise, search).0)
+                / (2.0 * h);
+            assert!(
+                (fd - g[idx]).abs() < 1e-5 * (1.0 + fd.abs()),
+                "coordinate {idx}: {} vs {fd}",
+                g[idx]
+            );
+        }
+    }
+
+    #[test]
+    fn direct_search_beats_the_zero_policy() {
+        let cfg = RunConfig {
+            n: 4,
+            ..RunConfig::default()
+        };
+        let env = Environment::draw(&cfg);
+        let spec = SearchSpec {
+            iterations: 60,
+            rollouts: 4,
+            steps: 300,
+            ..SearchSpec::default()
+        };
+        let found = best_linear_policy(&env, cfg.sigma, cfg.theta_max, cfg.seed, spec);
+        let e = EvalSpec {
+            rollouts: 8,
+            steps: 1000,
+            burn_in: 100,
+        };
+        let j0 = evaluate(&env, cfg.sigma, cfg.seed, &vec![[0.0; 5]; 4], e);
+        let js = evaluate(&env, cfg.sigma, cfg.seed, &found.thetas, e);
+        assert!(js > j0, "search J {js} vs J(0) {j0}");
+        assert!(
+            found
+                .thetas
+                .iter()
+                .flatten()
+                .all(|t| t.abs() <= cfg.theta_max)
+        );
+    }
+}
