@@ -1,1 +1,42 @@
-fn main() {}
+//! `netmarl`: the one binary of the project. Each subcommand is one role; this file only
+//! parses arguments, initialises tracing and hands over to the role's module.
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+mod replicate;
+
+/// Fully decentralized networked actor-critic (Zhang, Yang & Başar, CDC 2018).
+#[derive(Debug, Parser)]
+#[command(name = "netmarl", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Reproduce the paper's Section V experiment (networked vs centralized, EPG vs SPG).
+    Replicate(replicate::ReplicateArgs),
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Replicate(args) => replicate::run(args),
+    };
+    match result {
+        Ok(code) => code,
+        Err(err) => {
+            eprintln!("error: {err:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

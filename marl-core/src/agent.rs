@@ -144,7 +144,16 @@ pub(crate) fn td_step(
     TdStep { delta, wt, mu }
 }
 
-/// Actor step (10) for agent `i` at learning step `t`, with the pre-consensus critic `w`.
+/// What the critic tells the actor about one transition.
+pub(crate) struct Critique<'a> {
+    /// The pre-consensus critic `w_t`.
+    pub w: &'a DVector<f64>,
+    /// The TD error of the transition.
+    pub delta: f64,
+}
+
+/// Actor step (10) for agent `i` at learning step `t`, at the transition's point `now`
+/// where the agent's action was `a_i`.
 pub(crate) fn actor_step(
     model: &Model,
     t: u64,
@@ -152,9 +161,9 @@ pub(crate) fn actor_step(
     theta: &mut Theta,
     now: &CriticPoint,
     a_i: f64,
-    delta: f64,
-    w: &DVector<f64>,
+    critique: Critique<'_>,
 ) {
+    let Critique { w, delta } = critique;
     let cfg = &model.cfg;
     let beta = cfg.beta_theta(t);
     let psi = policy::psi(&model.env, i, now.s);
@@ -286,8 +295,10 @@ impl Agent {
                 &mut self.theta,
                 &prev.point,
                 prev.a_i,
-                td.delta,
-                &self.w,
+                Critique {
+                    w: &self.w,
+                    delta: td.delta,
+                },
             );
             self.mu = td.mu;
             self.last_td = td.delta;

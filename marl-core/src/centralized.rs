@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use nalgebra::DVector;
 
-use crate::agent::{Action, AgentError, Observation, actor_step, td_step};
+use crate::agent::{Action, AgentError, Critique, Observation, actor_step, td_step};
 use crate::critic::CriticPoint;
 use crate::env::POLICY_FEATURES;
 use crate::model::Model;
@@ -93,8 +93,10 @@ impl Centralized {
                     &mut self.thetas[i],
                     &now,
                     a[i],
-                    td.delta,
-                    &self.w,
+                    Critique {
+                        w: &self.w,
+                        delta: td.delta,
+                    },
                 );
             }
             self.mu = td.mu;

@@ -286,7 +286,7 @@ mod tests {
             steps: 1000,
             burn_in: 100,
         };
-        let j0 = evaluate(&env, cfg.sigma, cfg.seed, &vec![[0.0; 5]; 4], e);
+        let j0 = evaluate(&env, cfg.sigma, cfg.seed, &[[0.0; 5]; 4], e);
         let js = evaluate(&env, cfg.sigma, cfg.seed, &found.thetas, e);
         assert!(js > j0, "search J {js} vs J(0) {j0}");
         assert!(

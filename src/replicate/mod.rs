@@ -1,0 +1,316 @@
+//! `netmarl replicate`: runs the experiment jobs of `marl_core::experiment` on every
+//! core, shows progress, stops cleanly on Ctrl-C, and writes the summary, the table and
+//! the figures.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use marl_core::config::{CriticPreset, RewardSign, RunConfig, TopologySpec, WeightRule};
+use marl_core::eval::{EvalSpec, SearchSpec};
+use marl_core::experiment::{self, BaselineRecord, ExperimentSpec, Job, RunRecord, Summary};
+use rayon::prelude::*;
+
+mod figures;
+
+/// Arguments of `netmarl replicate`. Defaults are the paper's Section V setup.
+#[derive(Debug, Args)]
+pub struct ReplicateArgs {
+    /// Directory for summary.json, table.md, runs.json and the figures.
+    #[arg(long, default_value = "replicate-out")]
+    out: PathBuf,
+    /// Small version for smoke tests: 4 seeds × 5,000 steps, lighter evaluation.
+    #[arg(long)]
+    quick: bool,
+    /// Critic presets to compare.
+    #[arg(long, value_delimiter = ',', default_value = "paper,compat")]
+    critic: Vec<CriticPreset>,
+    /// Number of seeds (environments); default 20 (4 with --quick).
+    #[arg(long)]
+    seeds: Option<u64>,
+    /// Learning steps per run; default 50,000 (5,000 with --quick).
+    #[arg(long)]
+    steps: Option<u64>,
+    /// First run seed; the seeds are seed..seed+seeds.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Number of agents.
+    #[arg(long, default_value_t = 20)]
+    n: usize,
+    /// Consensus weights: metropolis (the paper's doubly stochastic choice) or uniform.
+    #[arg(long, default_value = "metropolis")]
+    weights: WeightRule,
+    /// Intended graph: random (the paper's, connectivity ratio 4/N), full, ring, or `0-1,1-2,...`.
+    #[arg(long, default_value = "random")]
+    topology: TopologySpec,
+    /// Reward sign: cost (regulate the state) or paper-literal.
+    #[arg(long, default_value = "cost")]
+    reward: RewardSign,
+    /// Stepsize offset t0 in (t + t0)^-x; 1 is the paper's literal schedule.
+    #[arg(long, default_value_t = 1000.0)]
+    t0: f64,
+    /// Plant coefficient phi.
+    #[arg(long, default_value_t = 0.9)]
+    phi: f64,
+    /// Exploration standard deviation.
+    #[arg(long, default_value_t = 0.1)]
+    sigma: f64,
+    /// Worker threads (default: every core).
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+impl ReplicateArgs {
+    fn spec(&self) -> Result<ExperimentSpec> {
+        let base = RunConfig {
+            seed: self.seed,
+            n: self.n,
+            phi: self.phi,
+            sigma: self.sigma,
+            reward: self.reward,
+            weights: self.weights,
+            topology: self.topology.clone(),
+            t0: self.t0,
+            ..RunConfig::default()
+        };
+        base.validate().context("invalid run configuration")?;
+        if self.critic.is_empty() {
+            bail!("--critic needs at least one preset");
+        }
+        let mut spec = ExperimentSpec::paper(base);
+        let mut critics = self.critic.clone();
+        critics.sort();
+        critics.dedup();
+        spec.critics = critics;
+        if self.quick {
+            spec.seeds = 4;
+            spec.steps = 5_000;
+            spec.eval = EvalSpec {
+                rollouts: 8,
+                steps: 1000,
+                burn_in: 100,
+            };
+            spec.search = SearchSpec {
+                iterations: 100,
+                ..SearchSpec::default()
+            };
+            spec.curve_points = 100;
+        }
+        if let Some(s) = self.seeds {
+            spec.seeds = s;
+        }
+        if let Some(s) = self.steps {
+            spec.steps = s;
+        }
+        if spec.seeds == 0 || spec.steps < 10 {
+            bail!(
+                "need at least 1 seed and 10 steps (got {} seeds, {} steps)",
+                spec.seeds,
+                spec.steps
+            );
+        }
+        Ok(spec)
+    }
+}
+
+enum Done {
+    Baseline(BaselineRecord),
+    Run(Box<RunRecord>),
+}
+
+/// Runs the experiment.
+pub fn run(args: ReplicateArgs) -> Result<ExitCode> {
+    let spec = args.spec()?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let cancelled = Arc::new(AtomicBool::new(false));
+    {
+        let c = cancelled.clone();
+        ctrlc::set_handler(move || {
+            if c.swap(true, Ordering::SeqCst) {
+                std::process::exit(130);
+            }
+            eprintln!("\ninterrupt: stopping after the current chunk of every run (Ctrl-C again to abort now)");
+        })
+        .context("cannot install the Ctrl-C handler")?;
+    }
+    let jobs = experiment::jobs(&spec);
+    let learn_jobs = jobs
+        .iter()
+        .filter(|j| matches!(j, Job::Learn { .. }))
+        .count() as u64;
+    let critics: Vec<String> = spec.critics.iter().map(|c| c.to_string()).collect();
+    println!(
+        "netmarl replicate: seed {} (seeds {}..{}), N = {}, {} steps, critics {}, reward {}, weights {}, topology {}, t0 = {}",
+        spec.base.seed,
+        spec.base.seed,
+        spec.base.seed + spec.seeds - 1,
+        spec.base.n,
+        spec.steps,
+        critics.join(","),
+        spec.base.reward,
+        spec.base.weights,
+        spec.base.topology,
+        spec.base.t0,
+    );
+    println!(
+        "{} learning runs + {} baseline searches -> {}",
+        learn_jobs,
+        spec.seeds,
+        args.out.display()
+    );
+
+    let pool = {
+        let mut b = rayon::ThreadPoolBuilder::new();
+        if let Some(t) = args.threads {
+            b = b.num_threads(t);
+        }
+        b.build().context("cannot start worker threads")?
+    };
+    // A baseline search costs about as much as a few thousand simulator steps: count it as `steps`.
+    let total = (learn_jobs + spec.seeds) * spec.steps;
+    let bar = ProgressBar::new(total);
+    bar.set_style(
+        ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {percent:>3}% eta {eta} {msg}")
+            .expect("static template")
+            .progress_chars("=> "),
+    );
+    let started = Instant::now();
+    let is_cancelled = || cancelled.load(Ordering::SeqCst);
+    let results: Vec<Option<Done>> = pool.install(|| {
+        jobs.par_iter()
+            .map(|job| {
+                if is_cancelled() {
+                    return None;
+                }
+                match *job {
+                    Job::Baseline { seed } => {
+                        let rec = experiment::run_baseline(&spec, seed);
+                        bar.inc(spec.steps);
+                        Some(Done::Baseline(rec))
+                    }
+                    Job::Learn {
+                        critic,
+                        algorithm,
+                        seed,
+                    } => {
+                        let mut tick = |k| bar.inc(k);
+                        let rec = experiment::run_learning(
+                            &spec,
+                            critic,
+                            algorithm,
+                            seed,
+                            &is_cancelled,
+                            &mut tick,
+                        )?;
+                        bar.set_message(format!("{critic}/{} seed {seed} done", algorithm.name()));
+                        Some(Done::Run(Box::new(rec)))
+                    }
+                }
+            })
+            .collect()
+    });
+    bar.finish_and_clear();
+    let wall = started.elapsed();
+    if is_cancelled() || results.iter().any(Option::is_none) {
+        let done = results.iter().filter(|r| r.is_some()).count();
+        eprintln!(
+            "interrupted after {:.1} s: {done} of {} jobs finished; nothing written",
+            wall.as_secs_f64(),
+            jobs.len()
+        );
+        return Ok(ExitCode::from(130));
+    }
+    let (mut baselines, mut runs) = (Vec::new(), Vec::new());
+    for r in results.into_iter().flatten() {
+        match r {
+            Done::Baseline(b) => baselines.push(b),
+            Done::Run(r) => runs.push(*r),
+        }
+    }
+    let summary = experiment::summarize(&spec, &baselines, &runs);
+    let table = table(&summary, wall.as_secs_f64());
+    write_json(&args.out.join("summary.json"), &summary)?;
+    write_json(
+        &args.out.join("runs.json"),
+        &serde_json::json!({ "baselines": baselines, "runs": runs }),
+    )?;
+    std::fs::write(args.out.join("table.md"), &table).context("cannot write table.md")?;
+    let figures = figures::write_figures(&args.out, &summary, &runs)?;
+    println!("{table}");
+    println!(
+        "wall time {:.1} s; wrote summary.json, runs.json, table.md and {} figure files to {}",
+        wall.as_secs_f64(),
+        figures.len(),
+        args.out.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Writes JSON through a temporary file and a rename, so a crash never leaves half a file.
+fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
+    let tmp = path.with_extension("json.tmp");
+    let text = serde_json::to_string_pretty(value).context("serialising results")?;
+    std::fs::write(&tmp, text).with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot rename into {}", path.display()))
+}
+
+fn fmt_pm(mean: f64, std: f64) -> String {
+    if mean.is_nan() {
+        "n/a".into()
+    } else {
+        format!("{mean:.4} ± {std:.4}")
+    }
+}
+
+/// The markdown table of the numbers.
+pub fn table(s: &Summary, wall_s: f64) -> String {
+    let c = &s.config;
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "## netmarl replicate — seed {}, {} seeds × {} steps, N = {}, reward `{}`, weights `{}`, topology `{}`, t0 = {}\n",
+        s.seed,
+        c.seeds,
+        c.steps,
+        c.base.n,
+        c.base.reward,
+        c.base.weights,
+        c.base.topology,
+        c.base.t0
+    );
+    let _ = writeln!(
+        out,
+        "J(θ = 0) mean: {:.4}; best linear policy J* (direct search) mean: {:.4}; wall time {:.1} s\n",
+        s.j_zero_mean, s.j_star_mean, wall_s
+    );
+    for (preset, algos) in &s.presets {
+        let k = algos.values().next().map(|a| a.critic_dim).unwrap_or(0);
+        let _ = writeln!(out, "### critic `{preset}` (K = {k})\n");
+        let _ = writeln!(
+            out,
+            "| algorithm | J final (mean ± std) | tail reward (mean ± std) | improved over J(0) | diverged | disagreement final |"
+        );
+        let _ = writeln!(out, "|---|---|---|---|---|---|");
+        for (name, a) in algos {
+            let _ = writeln!(
+                out,
+                "| {name} | {} | {} | {:.0}% | {}/{} | {:.3e} |",
+                fmt_pm(a.j_final_mean, a.j_final_std),
+                fmt_pm(a.tail_reward_mean, a.tail_reward_std),
+                100.0 * a.improved_fraction,
+                a.diverged,
+                a.seeds,
+                a.disagreement_final
+            );
+        }
+        let _ = writeln!(out);
+    }
+    out
+}
