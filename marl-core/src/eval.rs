@@ -67,7 +67,7 @@ pub fn evaluate(env: &Environment, sigma: f64, seed: u64, thetas: &[Theta], spec
 pub struct SearchSpec {
     /// Gradient iterations.
     pub iterations: usize,
-    /// Adam learning rate.
+    /// Initial step size of the backtracking ascent.
     pub learning_rate: f64,
     /// Rollouts per gradient (stream `Search`, the same every iteration).
     pub rollouts: usize,
@@ -75,6 +75,12 @@ pub struct SearchSpec {
     pub steps: usize,
     /// Burn-in steps.
     pub burn_in: usize,
+    /// Truncation of the pathwise gradient: the state's sensitivity to theta is reset every
+    /// `horizon` steps (0 = never). The closed loop is expansive for most policies (RBF
+    /// slopes summed over N agents), so the untruncated sensitivity explodes and the
+    /// fixed-noise objective is rough at small scales; a truncated gradient is a usable
+    /// ascent direction.
+    pub horizon: usize,
 }
 
 impl Default for SearchSpec {
@@ -85,6 +91,7 @@ impl Default for SearchSpec {
             rollouts: 8,
             steps: 600,
             burn_in: 100,
+            horizon: 5,
         }
     }
 }
@@ -110,6 +117,9 @@ fn pathwise_gradient(
         let mut s = rollout[0];
         let mut ds = vec![0.0; dim];
         for step in 0..spec.burn_in + spec.steps {
+            if spec.horizon > 0 && step % spec.horizon == 0 {
+                ds.iter_mut().for_each(|d| *d = 0.0);
+            }
             let z = &rollout[1 + step * per_step..1 + (step + 1) * per_step];
             let counted = step >= spec.burn_in;
             let mut psis: Vec<Theta> = Vec::with_capacity(n);
@@ -166,8 +176,10 @@ pub struct SearchResult {
     pub j_search: f64,
 }
 
-/// Direct search for the best linear policy: Adam ascent on the common-random-numbers
-/// estimate of J (rollouts from [`Stream::Search`] of `seed`), with the box projection.
+/// Direct search for the best linear policy: Adam ascent along the truncated pathwise
+/// gradient of the common-random-numbers estimate of J (rollouts from [`Stream::Search`]
+/// of `seed`, the same noise every iteration), with the box projection; the best iterate
+/// on that fixed-noise objective is returned.
 pub fn best_linear_policy(
     env: &Environment,
     sigma: f64,
@@ -186,15 +198,15 @@ pub fn best_linear_policy(
     let (mut m1, mut m2) = (vec![0.0; dim], vec![0.0; dim]);
     let (b1, b2, eps) = (0.9, 0.999, 1e-8);
     let mut best = (f64::NEG_INFINITY, thetas.clone());
-    for it in 1..=spec.iterations {
+    for it in 1..=spec.iterations + 1 {
         let (j, g) = pathwise_gradient(env, sigma, &thetas, &noise, spec);
         if j > best.0 {
             best = (j, thetas.clone());
         }
+        if it > spec.iterations || !g.iter().all(|x| x.is_finite()) {
+            break;
+        }
         for idx in 0..dim {
-            if !g[idx].is_finite() {
-                continue;
-            }
             m1[idx] = b1 * m1[idx] + (1.0 - b1) * g[idx];
             m2[idx] = b2 * m2[idx] + (1.0 - b2) * g[idx] * g[idx];
             let mh = m1[idx] / (1.0 - b1.powi(it as i32));
@@ -202,10 +214,6 @@ pub fn best_linear_policy(
             let th = &mut thetas[idx / POLICY_FEATURES][idx % POLICY_FEATURES];
             *th = (*th + spec.learning_rate * mh / (vh.sqrt() + eps)).clamp(-theta_max, theta_max);
         }
-    }
-    let (j, _) = pathwise_gradient(env, sigma, &thetas, &noise, spec);
-    if j > best.0 {
-        best = (j, thetas);
     }
     SearchResult {
         thetas: best.1,
@@ -239,6 +247,7 @@ mod tests {
             rollouts: 2,
             steps: 50,
             burn_in: 5,
+            horizon: 0,
             ..SearchSpec::default()
         };
         let mut rng = rng::stream(4, Stream::Search);

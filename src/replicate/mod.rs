@@ -182,6 +182,19 @@ pub fn run(args: ReplicateArgs) -> Result<ExitCode> {
             .progress_chars("=> "),
     );
     let started = Instant::now();
+    // Without a terminal the bar is hidden: log one line per finished job instead.
+    let log_lines = bar.is_hidden();
+    let finished = std::sync::atomic::AtomicUsize::new(0);
+    let job_count = jobs.len();
+    let log_done = |what: String| {
+        let k = finished.fetch_add(1, Ordering::SeqCst) + 1;
+        if log_lines {
+            eprintln!(
+                "[{k}/{job_count} jobs, {:.0} s] {what}",
+                started.elapsed().as_secs_f64()
+            );
+        }
+    };
     let is_cancelled = || cancelled.load(Ordering::SeqCst);
     let results: Vec<Option<Done>> = pool.install(|| {
         jobs.par_iter()
@@ -193,6 +206,10 @@ pub fn run(args: ReplicateArgs) -> Result<ExitCode> {
                     Job::Baseline { seed } => {
                         let rec = experiment::run_baseline(&spec, seed);
                         bar.inc(spec.steps);
+                        log_done(format!(
+                            "baseline seed {seed}: J(0) = {:.4}, J* = {:.4}",
+                            rec.j_zero, rec.j_star
+                        ));
                         Some(Done::Baseline(rec))
                     }
                     Job::Learn {
@@ -209,7 +226,19 @@ pub fn run(args: ReplicateArgs) -> Result<ExitCode> {
                             &is_cancelled,
                             &mut tick,
                         )?;
-                        bar.set_message(format!("{critic}/{} seed {seed} done", algorithm.name()));
+                        let what = match rec.diverged_at {
+                            Some(t) => format!(
+                                "{critic}/{} seed {seed}: diverged at step {t}",
+                                algorithm.name()
+                            ),
+                            None => format!(
+                                "{critic}/{} seed {seed}: J = {:.4}",
+                                algorithm.name(),
+                                rec.j_final
+                            ),
+                        };
+                        bar.set_message(what.clone());
+                        log_done(what);
                         Some(Done::Run(Box::new(rec)))
                     }
                 }
