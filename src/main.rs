@@ -6,6 +6,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod replicate;
+mod roles;
 
 /// Fully decentralized networked actor-critic (Zhang, Yang & Başar, CDC 2018).
 #[derive(Debug, Parser)]
@@ -17,6 +18,12 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Run the plant and N agents on loopback: the main job (embedded, or --processes).
+    Up(roles::UpArgs),
+    /// Run the plant service (one per run).
+    Plant(roles::PlantArgs),
+    /// Run one agent daemon.
+    Agent(roles::AgentArgs),
     /// Reproduce the paper's Section V experiment (networked vs centralized, EPG vs SPG).
     Replicate(replicate::ReplicateArgs),
 }
@@ -24,13 +31,17 @@ enum Command {
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,zenoh=warn".into()),
         )
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Replicate(args) => replicate::run(args),
+        Command::Up(args) => roles::up(args),
+        Command::Plant(args) => roles::plant(args),
+        Command::Agent(args) => roles::agent(args),
     };
     match result {
         Ok(code) => code,

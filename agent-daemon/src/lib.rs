@@ -1,4 +1,710 @@
-//! One agent = one zenoh peer: drives `marl_core::Agent` from network events
-//! (observation, private reward, neighbours' gossip) and publishes its action and gossip.
+//! One agent = one zenoh peer. The daemon is thin: it turns network events into calls on
+//! `marl_core::Agent` (observe → gossip → mix → act) and carries out what it returns;
+//! nothing here computes the algorithm.
 //!
-//! Not built yet: it arrives with the networked runtime (issue 3).
+//! Per round k (ARCHITECTURE.md, "Round protocol"): wait for the plant's `Step k` and the
+//! private reward of round k; `observe`; publish `wt` to each intended neighbour on
+//! `gossip/<me>/<j>`; wait until every expected neighbour (intended ∩ alive) delivered
+//! round k or the gossip deadline passed; `mix` with what arrived; `act`; publish the
+//! action for round k+1; checkpoint every `checkpoint_every` rounds.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::future::Future;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use marl_core::{Agent, AgentError, AgentSnapshot, Model, Observation, Received};
+use protocol::checkpoint::{self, Loaded};
+use protocol::wire::{self, Window};
+use protocol::zenoh::{self, Wait};
+use protocol::{
+    ActionMsg, GossipMsg, Keys, NetOptions, PROTOCOL_VERSION, PlantMsg, Reject, RejectCounters,
+    RunSpec,
+};
+use serde::Serialize;
+use thiserror::Error;
+use tokio::sync::{Notify, mpsc};
+use tracing::{info, warn};
+
+mod http;
+
+/// Format tag of agent checkpoints.
+pub const CHECKPOINT_FORMAT: &str = "netmarl-agent";
+
+/// How to run one agent.
+#[derive(Clone, Debug)]
+pub struct AgentOptions {
+    /// Agent id.
+    pub id: usize,
+    /// Run id (key prefix).
+    pub run: String,
+    /// Zenoh endpoints and scouting.
+    pub net: NetOptions,
+    /// Directory for the checkpoint.
+    pub data_dir: PathBuf,
+    /// Address of `/healthz`, `/metrics`, `/state` (none: no HTTP).
+    pub http: Option<SocketAddr>,
+    /// How long to keep asking for the run spec before giving up.
+    pub spec_timeout: Duration,
+}
+
+/// Why the daemon stopped with an error.
+#[derive(Debug, Error)]
+pub enum DaemonError {
+    /// Zenoh refused something.
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+    /// The network configuration is invalid.
+    #[error(transparent)]
+    Net(#[from] protocol::net::NetError),
+    /// Bad run id.
+    #[error(transparent)]
+    RunId(#[from] protocol::keys::BadRunId),
+    /// No run spec arrived in time, or it was invalid.
+    #[error("run spec: {0}")]
+    Spec(String),
+    /// Checkpoint I/O.
+    #[error(transparent)]
+    Checkpoint(#[from] checkpoint::CheckpointError),
+    /// The HTTP endpoint could not bind.
+    #[error("http {addr}: {source}")]
+    Http {
+        /// The address.
+        addr: SocketAddr,
+        /// The error.
+        source: std::io::Error,
+    },
+    /// The critic diverged.
+    #[error(transparent)]
+    Agent(#[from] AgentError),
+}
+
+fn zerr(e: impl std::fmt::Display) -> DaemonError {
+    DaemonError::Zenoh(e.to_string())
+}
+
+/// What the agent exposes on `/state` and its `state/<i>` queryable.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct AgentView {
+    /// Agent id.
+    pub id: usize,
+    /// Run id.
+    pub run: String,
+    /// Last round whose action was sent.
+    pub round: u64,
+    /// Learning steps done.
+    pub steps: u64,
+    /// Policy parameters.
+    pub theta: Vec<f64>,
+    /// Critic parameters.
+    pub w: Vec<f64>,
+    /// Average-reward estimate.
+    pub mu: f64,
+    /// TD error of the last step.
+    pub td_error: f64,
+    /// Intended degree last round.
+    pub degree: usize,
+    /// `N_i(t)` last round (heard and mixed).
+    pub neighbours: Vec<usize>,
+    /// Consensus weights last round, `(j, c_ij)`.
+    pub weights: Vec<(usize, f64)>,
+    /// Intended neighbours whose gossip missed the deadline last round.
+    pub missing: Vec<usize>,
+    /// Agents whose liveliness token this agent sees (direct sessions).
+    pub peers_alive: Vec<usize>,
+    /// Gossip messages mixed, per sender.
+    pub mixed_from: BTreeMap<usize, u64>,
+    /// Counters.
+    pub counters: Counters,
+    /// Round of the last checkpoint written.
+    pub checkpoint_round: Option<u64>,
+    /// Round and learning steps restored from a checkpoint at start.
+    pub restored: Option<(u64, u64)>,
+}
+
+/// Event counters of one agent.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct Counters {
+    /// Rounds completed (action sent).
+    pub rounds: u64,
+    /// Gossip messages sent.
+    pub gossip_sent: u64,
+    /// Gossip messages accepted by the decoder.
+    pub gossip_received: u64,
+    /// Rejections by reason (gossip, plant, reward).
+    pub rejected: BTreeMap<String, u64>,
+    /// Times the transition chain was restarted (missed rounds, restarts).
+    pub resyncs: u64,
+    /// Rounds where the gossip deadline passed before every expected neighbour delivered.
+    pub gossip_timeouts: u64,
+    /// Events dropped because the event queue was full.
+    pub events_dropped: u64,
+}
+
+/// Shared between the round loop, zenoh callbacks and the HTTP handlers.
+pub(crate) struct Shared {
+    view: Mutex<AgentView>,
+    rejects: RejectCounters,
+    inbox: Mutex<BTreeMap<usize, GossipMsg>>,
+    inbox_notify: Notify,
+    alive: Mutex<BTreeSet<usize>>,
+    alive_notify: Notify,
+    round_now: AtomicU64,
+    events_dropped: AtomicU64,
+    round_seconds: prometheus_client::metrics::histogram::Histogram,
+}
+
+impl Shared {
+    pub(crate) fn view_json(&self) -> String {
+        let mut v = self.view.lock().expect("view lock").clone();
+        v.peers_alive = self
+            .alive
+            .lock()
+            .expect("alive lock")
+            .iter()
+            .copied()
+            .collect();
+        v.counters.rejected = self
+            .rejects
+            .snapshot()
+            .into_iter()
+            .filter(|(_, c)| *c > 0)
+            .map(|(r, c)| (r.to_owned(), c))
+            .collect();
+        v.counters.events_dropped = self.events_dropped.load(Ordering::Relaxed);
+        serde_json::to_string(&v).expect("view serialises")
+    }
+}
+
+enum Event {
+    Plant(PlantMsg),
+    Reward(u64, f64),
+}
+
+/// Bound of the event queue between zenoh callbacks and the round loop.
+const EVENT_QUEUE: usize = 1024;
+/// Rewards and steps kept while waiting for their partner message.
+const PENDING_ROUNDS: usize = 8;
+
+/// Fetches the run spec from the plant's queryable, retrying until `timeout`.
+pub async fn fetch_spec(
+    session: &zenoh::Session,
+    keys: &Keys,
+    timeout: Duration,
+) -> Result<RunSpec, DaemonError> {
+    let started = Instant::now();
+    loop {
+        let replies = session
+            .get(keys.spec())
+            .timeout(Duration::from_millis(500))
+            .await
+            .map_err(zerr)?;
+        while let Ok(reply) = replies.recv_async().await {
+            if let Ok(sample) = reply.result() {
+                let spec: RunSpec = serde_json::from_slice(&sample.payload().to_bytes())
+                    .map_err(|e| DaemonError::Spec(format!("undecodable: {e}")))?;
+                if spec.v != PROTOCOL_VERSION {
+                    return Err(DaemonError::Spec(format!(
+                        "protocol version {} (this build speaks {PROTOCOL_VERSION})",
+                        spec.v
+                    )));
+                }
+                return Ok(spec);
+            }
+        }
+        if started.elapsed() > timeout {
+            return Err(DaemonError::Spec(format!(
+                "no plant answered on {} within {:?}",
+                keys.spec(),
+                timeout
+            )));
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
+/// Runs agent `opts.id` until `shutdown` resolves; checkpoints on the way out.
+pub async fn run(
+    opts: AgentOptions,
+    shutdown: impl Future<Output = ()>,
+) -> Result<(), DaemonError> {
+    let keys = Keys::new(&opts.run)?;
+    let me = opts.id;
+    let session = zenoh::open(protocol::zenoh_config(&opts.net)?)
+        .await
+        .map_err(zerr)?;
+    let _alive = session
+        .liveliness()
+        .declare_token(keys.alive_agent(me))
+        .await
+        .map_err(zerr)?;
+    let spec = tokio::select! {
+        s = fetch_spec(&session, &keys, opts.spec_timeout) => s?,
+        () = tokio::time::sleep(opts.spec_timeout + Duration::from_secs(1)) => return Err(DaemonError::Spec("timed out".into())),
+    };
+    let model = Model::new(spec.config.clone()).map_err(|e| DaemonError::Spec(e.to_string()))?;
+    if me >= model.cfg.n {
+        return Err(DaemonError::Spec(format!(
+            "agent id {me} but the run has {} agents",
+            model.cfg.n
+        )));
+    }
+    let ckpt_path = opts.data_dir.join(format!("agent-{me}.ckpt"));
+    let (mut agent, restored) =
+        match checkpoint::load::<AgentSnapshot>(&ckpt_path, CHECKPOINT_FORMAT)? {
+            Loaded::Fresh => (Agent::new(model.clone(), me), None),
+            Loaded::Found {
+                round,
+                body,
+                from_previous,
+            } => {
+                let steps = body.steps;
+                let agent = Agent::restore(model.clone(), body)?;
+                info!(
+                    agent = me,
+                    round, steps, from_previous, "resumed from checkpoint"
+                );
+                (agent, Some((round, steps)))
+            }
+        };
+    let shared = Arc::new(Shared {
+        view: Mutex::new(AgentView {
+            id: me,
+            run: opts.run.clone(),
+            restored,
+            checkpoint_round: restored.map(|r| r.0),
+            ..AgentView::default()
+        }),
+        rejects: RejectCounters::default(),
+        inbox: Mutex::new(BTreeMap::new()),
+        inbox_notify: Notify::new(),
+        alive: Mutex::new(BTreeSet::new()),
+        alive_notify: Notify::new(),
+        round_now: AtomicU64::new(0),
+        events_dropped: AtomicU64::new(0),
+        round_seconds: prometheus_client::metrics::histogram::Histogram::new(
+            prometheus_client::metrics::histogram::exponential_buckets(0.0005, 2.0, 14),
+        ),
+    });
+    update_view(&shared, &agent);
+    let http = match opts.http {
+        Some(addr) => Some(
+            http::serve(addr, shared.clone())
+                .await
+                .map_err(|source| DaemonError::Http { addr, source })?,
+        ),
+        None => None,
+    };
+
+    // Zenoh callbacks: decode, validate, hand over. They never block.
+    let (tx, mut rx) = mpsc::channel::<Event>(EVENT_QUEUE);
+    let n = model.cfg.n;
+    let k = model.k;
+    let sh = shared.clone();
+    let txp = tx.clone();
+    let _plant_sub = session
+        .declare_subscriber(keys.plant())
+        .callback(
+            move |sample| match wire::decode_plant(&sample.payload().to_bytes(), n) {
+                Ok(msg) => {
+                    if txp.try_send(Event::Plant(msg)).is_err() {
+                        sh.events_dropped.fetch_add(1, Ordering::Relaxed);
+                    }
+                }
+                Err(r) => log_reject(&sh, r, "plant"),
+            },
+        )
+        .await
+        .map_err(zerr)?;
+    let sh = shared.clone();
+    let kr = keys.clone();
+    let _reward_sub = session
+        .declare_subscriber(keys.reward(me))
+        .callback(move |sample| {
+            let key = kr
+                .parse_agent("reward", sample.key_expr().as_str())
+                .unwrap_or(usize::MAX);
+            match wire::decode_reward(&sample.payload().to_bytes(), key, me) {
+                Ok(msg) => {
+                    if tx.try_send(Event::Reward(msg.round, msg.reward)).is_err() {
+                        sh.events_dropped.fetch_add(1, Ordering::Relaxed);
+                    }
+                }
+                Err(r) => log_reject(&sh, r, "reward"),
+            }
+        })
+        .await
+        .map_err(zerr)?;
+    let sh = shared.clone();
+    let kg = keys.clone();
+    let _gossip_sub = session
+        .declare_subscriber(keys.gossip_to(me))
+        .callback(move |sample| {
+            let Some((from, to)) = kg.parse_gossip(sample.key_expr().as_str()) else {
+                log_reject(&sh, Reject::Sender, "gossip");
+                return;
+            };
+            let window = Window {
+                now: sh.round_now.load(Ordering::Acquire),
+                behind: 0,
+                ahead: 2,
+            };
+            match wire::decode_gossip(&sample.payload().to_bytes(), from, to, me, n, k, window) {
+                Ok(msg) => {
+                    let mut inbox = sh.inbox.lock().expect("inbox lock");
+                    // Keep the newest round per neighbour (never a FIFO that could block).
+                    if inbox.get(&from).is_none_or(|old| old.round <= msg.round) {
+                        inbox.insert(from, msg);
+                    }
+                    drop(inbox);
+                    sh.view.lock().expect("view lock").counters.gossip_received += 1;
+                    sh.inbox_notify.notify_one();
+                }
+                Err(r) => log_reject(&sh, r, "gossip"),
+            }
+        })
+        .await
+        .map_err(zerr)?;
+    let sh = shared.clone();
+    let kl = keys.clone();
+    let _alive_sub = session
+        .liveliness()
+        .declare_subscriber(keys.alive_agents())
+        .history(true)
+        .callback(move |sample| {
+            if let Some(j) = kl.parse_agent("alive/agent", sample.key_expr().as_str()) {
+                let mut alive = sh.alive.lock().expect("alive lock");
+                match sample.kind() {
+                    zenoh::sample::SampleKind::Put => alive.insert(j),
+                    zenoh::sample::SampleKind::Delete => alive.remove(&j),
+                };
+                drop(alive);
+                sh.alive_notify.notify_one();
+            }
+        })
+        .await
+        .map_err(zerr)?;
+    let _state_q = {
+        let sh = shared.clone();
+        let key = keys.state(me);
+        let reply_key = key.clone();
+        session
+            .declare_queryable(key)
+            .callback(move |query| {
+                if let Err(e) = query.reply(reply_key.clone(), sh.view_json()).wait() {
+                    warn!(agent = me, "state reply failed: {e}");
+                }
+            })
+            .await
+            .map_err(zerr)?
+    };
+    // Ready once every other agent of the run is seen (or after the start timeout): the
+    // plant starts round 0 only when all agents are ready, so round 0's neighbours are
+    // known. This runs beside the round loop, so a restarted agent rejoins at once.
+    let ready_task = {
+        let sh = shared.clone();
+        let session = session.clone();
+        let key = keys.ready_agent(me);
+        let start_wait = Duration::from_millis(spec.timing.start_timeout_ms);
+        tokio::spawn(async move {
+            let deadline = tokio::time::Instant::now() + start_wait;
+            loop {
+                let notified = sh.alive_notify.notified();
+                let seen = sh
+                    .alive
+                    .lock()
+                    .expect("alive lock")
+                    .iter()
+                    .filter(|&&j| j != me)
+                    .count();
+                if seen + 1 >= n || tokio::time::Instant::now() >= deadline {
+                    break;
+                }
+                let _ = tokio::time::timeout_at(deadline, notified).await;
+            }
+            let token = session.liveliness().declare_token(key).await;
+            if let Err(e) = &token {
+                warn!(agent = me, "cannot declare readiness: {e}");
+            }
+            // Hold the token for the session's lifetime.
+            std::future::pending::<()>().await;
+            drop(token);
+        })
+    };
+    info!(agent = me, run = %opts.run, n, k, "agent ready");
+
+    let mut driver = Driver {
+        me,
+        keys: keys.clone(),
+        session: session.clone(),
+        shared: shared.clone(),
+        spec,
+        steps: BTreeMap::new(),
+        rewards: BTreeMap::new(),
+        ckpt_path,
+        last_ckpt_round: restored.map(|r| r.0),
+    };
+    tokio::pin!(shutdown);
+    let result = loop {
+        tokio::select! {
+            () = &mut shutdown => break Ok(()),
+            ev = rx.recv() => {
+                let Some(ev) = ev else { break Ok(()) };
+                if let Err(e) = driver.on_event(&mut agent, ev).await {
+                    break Err(e);
+                }
+            }
+        }
+    };
+    // Graceful stop: flush the checkpoint, then let the session go (tokens undeclare).
+    driver.checkpoint(&agent, driver.shared.round_now.load(Ordering::Acquire))?;
+    info!(agent = me, steps = agent.steps(), "agent stopped");
+    ready_task.abort();
+    if let Some(h) = http {
+        h.abort();
+    }
+    session.close().await.map_err(zerr)?;
+    result
+}
+
+fn log_reject(sh: &Shared, r: Reject, what: &str) {
+    let count = sh.rejects.count(r);
+    // Log once per burst: the first, then every power of two.
+    if count.is_power_of_two() {
+        warn!(reason = r.as_str(), count, "rejected {what} message: {r}");
+    }
+}
+
+fn update_view(shared: &Shared, agent: &Agent) {
+    let mut v = shared.view.lock().expect("view lock");
+    v.steps = agent.steps();
+    v.theta = agent.theta().to_vec();
+    v.w = agent.w().iter().copied().collect();
+    v.mu = agent.mu();
+    v.td_error = agent.last_td_error();
+}
+
+struct Driver {
+    me: usize,
+    keys: Keys,
+    session: zenoh::Session,
+    shared: Arc<Shared>,
+    spec: RunSpec,
+    steps: BTreeMap<u64, PlantMsg>,
+    rewards: BTreeMap<u64, f64>,
+    ckpt_path: PathBuf,
+    last_ckpt_round: Option<u64>,
+}
+
+impl Driver {
+    async fn on_event(&mut self, agent: &mut Agent, ev: Event) -> Result<(), DaemonError> {
+        match ev {
+            Event::Plant(PlantMsg::Prompt { round, s, .. }) => {
+                // Bootstrapping or a restarted plant: start a new chain at s.
+                self.steps.clear();
+                self.rewards.clear();
+                agent.start(s);
+                self.shared.view.lock().expect("view lock").counters.resyncs +=
+                    u64::from(agent.steps() > 0);
+                self.act(agent, round).await?;
+            }
+            Event::Plant(step @ PlantMsg::Step { .. }) => {
+                self.steps.insert(step.round(), step);
+            }
+            Event::Reward(round, r) => {
+                self.rewards.insert(round, r);
+            }
+        }
+        // Process every round whose observation and reward are both here, oldest first.
+        while let Some((&round, _)) = self
+            .steps
+            .iter()
+            .find(|(r, _)| self.rewards.contains_key(r))
+        {
+            let step = self.steps.remove(&round).expect("present");
+            let reward = self.rewards.remove(&round).expect("present");
+            self.steps.retain(|r, _| *r > round);
+            self.rewards.retain(|r, _| *r > round);
+            self.on_round(agent, step, reward).await?;
+        }
+        while self.steps.len() > PENDING_ROUNDS {
+            self.steps.pop_first();
+        }
+        while self.rewards.len() > PENDING_ROUNDS {
+            self.rewards.pop_first();
+        }
+        Ok(())
+    }
+
+    async fn on_round(
+        &mut self,
+        agent: &mut Agent,
+        step: PlantMsg,
+        reward: f64,
+    ) -> Result<(), DaemonError> {
+        let PlantMsg::Step {
+            round,
+            s,
+            actions,
+            means,
+            s_next,
+            ..
+        } = step
+        else {
+            return Ok(());
+        };
+        let started = Instant::now();
+        let model = agent.model().clone();
+        let obs = Observation {
+            round,
+            s,
+            actions,
+            means,
+            s_next,
+        };
+        let point = Arc::new(model.point(obs.s, &obs.actions, &obs.means));
+        let graph = model.topology.graph(round);
+        let gossip = match agent.observe(&obs, reward, point.clone(), &graph) {
+            Ok(g) => g,
+            Err(AgentError::OutOfSequence(_)) => {
+                // Missed rounds (or a restart): a new chain begins with this observation.
+                agent.resync();
+                self.shared.view.lock().expect("view lock").counters.resyncs += 1;
+                agent.observe(&obs, reward, point, &graph)?
+            }
+            Err(e) => return Err(e.into()),
+        };
+        if let Some(g) = gossip {
+            let payload = protocol::encode(&GossipMsg {
+                v: PROTOCOL_VERSION,
+                round,
+                from: self.me,
+                degree: g.degree,
+                w: g.wt.iter().copied().collect(),
+            });
+            let intended = agent.pending_neighbours().to_vec();
+            for &j in &intended {
+                self.session
+                    .put(self.keys.gossip(self.me, j), payload.clone())
+                    .congestion_control(zenoh::qos::CongestionControl::Drop)
+                    .express(true)
+                    .await
+                    .map_err(zerr)?;
+            }
+            self.shared
+                .view
+                .lock()
+                .expect("view lock")
+                .counters
+                .gossip_sent += intended.len() as u64;
+            let timed_out = self.wait_for_gossip(round, &intended).await;
+            let inbox: Vec<GossipMsg> = {
+                let inbox = self.shared.inbox.lock().expect("inbox lock");
+                intended
+                    .iter()
+                    .filter_map(|j| inbox.get(j))
+                    .filter(|m| m.round == round)
+                    .cloned()
+                    .collect()
+            };
+            let vectors: Vec<marl_core::nalgebra::DVector<f64>> = inbox
+                .iter()
+                .map(|m| marl_core::nalgebra::DVector::from_vec(m.w.clone()))
+                .collect();
+            let received: Vec<Received<'_>> = inbox
+                .iter()
+                .zip(&vectors)
+                .map(|(m, w)| Received {
+                    id: m.from,
+                    round: m.round,
+                    degree: m.degree,
+                    wt: w,
+                })
+                .collect();
+            let report = agent
+                .mix(&received)
+                .expect("a pending update exists after learning");
+            let mut v = self.shared.view.lock().expect("view lock");
+            v.degree = intended.len();
+            v.neighbours = report
+                .weights
+                .iter()
+                .map(|(j, _)| *j)
+                .filter(|j| *j != self.me)
+                .collect();
+            for j in &v.neighbours.clone() {
+                *v.mixed_from.entry(*j).or_default() += 1;
+            }
+            v.weights = report.weights;
+            v.missing = report.missing;
+            v.counters.gossip_timeouts += u64::from(timed_out);
+        }
+        self.act(agent, round + 1).await?;
+        self.shared
+            .round_seconds
+            .observe(started.elapsed().as_secs_f64());
+        if round % self.spec.checkpoint_every.max(1) == 0 {
+            self.checkpoint(agent, round + 1)?;
+        }
+        Ok(())
+    }
+
+    /// Waits until every expected neighbour (intended ∩ alive) delivered round `round`, or
+    /// the deadline. Returns whether the deadline cut the wait short.
+    async fn wait_for_gossip(&self, round: u64, intended: &[usize]) -> bool {
+        let deadline = tokio::time::Instant::now()
+            + Duration::from_millis(self.spec.timing.gossip_deadline_ms);
+        loop {
+            let notified = self.shared.inbox_notify.notified();
+            let complete = {
+                let alive = self.shared.alive.lock().expect("alive lock");
+                let inbox = self.shared.inbox.lock().expect("inbox lock");
+                intended
+                    .iter()
+                    .all(|j| !alive.contains(j) || inbox.get(j).is_some_and(|m| m.round >= round))
+            };
+            if complete {
+                return false;
+            }
+            if tokio::time::timeout_at(deadline, notified).await.is_err() {
+                return true;
+            }
+        }
+    }
+
+    async fn act(&mut self, agent: &mut Agent, round: u64) -> Result<(), DaemonError> {
+        let action = agent.act()?;
+        let msg = ActionMsg {
+            v: PROTOCOL_VERSION,
+            round,
+            agent: self.me,
+            a: action.a,
+            eta: action.eta,
+        };
+        self.shared.round_now.store(round, Ordering::Release);
+        self.session
+            .put(self.keys.action(self.me), protocol::encode(&msg))
+            .congestion_control(zenoh::qos::CongestionControl::Drop)
+            .express(true)
+            .await
+            .map_err(zerr)?;
+        update_view(&self.shared, agent);
+        let mut v = self.shared.view.lock().expect("view lock");
+        v.round = round;
+        v.counters.rounds += 1;
+        Ok(())
+    }
+
+    fn checkpoint(&mut self, agent: &Agent, round: u64) -> Result<(), DaemonError> {
+        if self.last_ckpt_round == Some(round) {
+            return Ok(());
+        }
+        checkpoint::save(&self.ckpt_path, CHECKPOINT_FORMAT, round, &agent.snapshot())?;
+        self.last_ckpt_round = Some(round);
+        self.shared.view.lock().expect("view lock").checkpoint_round = Some(round);
+        Ok(())
+    }
+}

@@ -15,6 +15,7 @@
 use std::sync::Arc;
 
 use nalgebra::DVector;
+use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::config::ActorKind;
@@ -99,8 +100,11 @@ pub enum AgentError {
         /// Agents in the run.
         expected: usize,
     },
-    /// The critic or the TD error left the finite numbers: the run diverged.
-    #[error("diverged at learning step {0}: non-finite critic")]
+    /// A snapshot that does not fit this run (other id, other critic size, non-finite).
+    #[error("snapshot does not fit this run: {0}")]
+    BadSnapshot(&'static str),
+    /// The critic or the TD error left the sane range (see [`DIVERGENCE_LIMIT`]).
+    #[error("diverged at learning step {0}: critic beyond 1e12 or non-finite")]
     Diverged(u64),
 }
 
@@ -124,6 +128,16 @@ pub(crate) struct TdStep {
     pub delta: f64,
     pub wt: DVector<f64>,
     pub mu: f64,
+}
+
+/// A critic beyond this magnitude has diverged: no reward scale of this plant comes near
+/// it, and past it norms overflow long before the numbers turn non-finite.
+pub const DIVERGENCE_LIMIT: f64 = 1e12;
+
+/// Whether a TD step left the sane range (non-finite or beyond [`DIVERGENCE_LIMIT`]).
+pub(crate) fn diverged(td: &TdStep) -> bool {
+    let bad = |x: f64| !x.is_finite() || x.abs() > DIVERGENCE_LIMIT;
+    bad(td.delta) || td.wt.iter().any(|&x| bad(x))
 }
 
 /// TD step (9), (6), (7) at learning step `t`.
@@ -191,6 +205,25 @@ pub(crate) fn actor_step(
     policy::project(theta, cfg.theta_max);
 }
 
+/// What survives a restart: the learned parameters and the exploration stream.
+/// The transition memory is not kept: a restored agent resynchronises on the next
+/// observation (it completes no transition until it has seen two in a row).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AgentSnapshot {
+    /// Agent id.
+    pub id: usize,
+    /// Policy parameters.
+    pub theta: Theta,
+    /// Critic parameters after the last consensus step.
+    pub w: Vec<f64>,
+    /// Average-reward estimate.
+    pub mu: f64,
+    /// Learning steps done.
+    pub steps: u64,
+    /// Exploration stream, at its current position.
+    pub rng: StreamRng,
+}
+
 /// One agent of the networked actor-critic.
 #[derive(Clone, Debug)]
 pub struct Agent {
@@ -230,6 +263,52 @@ impl Agent {
             pending: None,
             last_td: 0.0,
         }
+    }
+
+    /// Rebuilds an agent from a snapshot of the same run.
+    pub fn restore(model: Arc<Model>, snap: AgentSnapshot) -> Result<Self, AgentError> {
+        if snap.id >= model.cfg.n {
+            return Err(AgentError::BadSnapshot("agent id out of range"));
+        }
+        if snap.w.len() != model.k {
+            return Err(AgentError::BadSnapshot("critic dimension differs"));
+        }
+        if !snap
+            .w
+            .iter()
+            .chain(&snap.theta)
+            .chain([&snap.mu])
+            .all(|x| x.is_finite())
+        {
+            return Err(AgentError::BadSnapshot("non-finite parameter"));
+        }
+        let mut agent = Self::new(model, snap.id);
+        agent.theta = snap.theta;
+        agent.w = DVector::from_vec(snap.w);
+        agent.mu = snap.mu;
+        agent.t = snap.steps;
+        agent.rng = snap.rng;
+        Ok(agent)
+    }
+
+    /// The state to checkpoint.
+    pub fn snapshot(&self) -> AgentSnapshot {
+        AgentSnapshot {
+            id: self.id,
+            theta: self.theta,
+            w: self.w.iter().copied().collect(),
+            mu: self.mu,
+            steps: self.t,
+            rng: self.rng.clone(),
+        }
+    }
+
+    /// Forgets the transition memory and any pending update (after missed rounds, a
+    /// restart, or a plant that restarted): the next observation starts a new chain.
+    pub fn resync(&mut self) {
+        self.s_now = None;
+        self.prev = None;
+        self.pending = None;
     }
 
     /// Round 0: the initial state `s_0`.
@@ -285,7 +364,7 @@ impl Agent {
                 &prev.point,
                 &point,
             );
-            if !td.delta.is_finite() || !td.wt.iter().all(|x| x.is_finite()) {
+            if diverged(&td) {
                 return Err(AgentError::Diverged(t));
             }
             actor_step(
@@ -371,6 +450,19 @@ impl Agent {
             missing,
             ignored,
         })
+    }
+
+    /// Whether a local update awaits consensus this round.
+    pub fn has_pending(&self) -> bool {
+        self.pending.is_some()
+    }
+
+    /// Intended neighbours of the pending round (empty when nothing is pending).
+    pub fn pending_neighbours(&self) -> &[usize] {
+        self.pending
+            .as_ref()
+            .map(|p| p.intended.as_slice())
+            .unwrap_or(&[])
     }
 
     /// Agent id.

@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use nalgebra::DVector;
 
-use crate::agent::{Action, AgentError, Critique, Observation, actor_step, td_step};
+use crate::agent::{Action, AgentError, Critique, Observation, actor_step, diverged, td_step};
 use crate::critic::CriticPoint;
 use crate::env::POLICY_FEATURES;
 use crate::model::Model;
@@ -82,7 +82,7 @@ impl Centralized {
         if let Some((now, a, r)) = self.prev.take() {
             let t = self.t;
             let td = td_step(&self.model, t, &self.w, self.mu, r, &now, &point);
-            if !td.delta.is_finite() || !td.wt.iter().all(|x| x.is_finite()) {
+            if diverged(&td) {
                 return Err(AgentError::Diverged(t));
             }
             for i in 0..self.model.cfg.n {

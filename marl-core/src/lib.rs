@@ -26,10 +26,14 @@ pub mod rng;
 pub mod sim;
 pub mod topology;
 
-pub use agent::{Action, Agent, AgentError, Gossip, MixReport, Observation, Received};
+pub use agent::{
+    Action, Agent, AgentError, AgentSnapshot, Gossip, MixReport, Observation, Received,
+};
 pub use centralized::Centralized;
 pub use config::{
     ActorKind, ConfigError, CriticPreset, RewardSign, RunConfig, TopologySpec, WeightRule,
 };
 pub use model::Model;
+/// Re-exported so that runtimes use the same vector type.
+pub use nalgebra;
 pub use sim::{CentralizedSim, NetworkedSim, RoundStats, SimNetwork};

@@ -1,0 +1,134 @@
+//! The zenoh configuration shared by every process (ZENOH.md has the measurements
+//! behind each value).
+//!
+//! Precedence: zenoh defaults < `--config FILE` < the settings below < explicit
+//! `listen` / `connect` endpoints. Every process is a **peer** (peers never relay in
+//! zenoh 1.10, so "who I heard from" is "who I have a direct session with").
+
+use std::path::PathBuf;
+
+use thiserror::Error;
+
+/// Network options of one process.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct NetOptions {
+    /// Endpoints to listen on, e.g. `tcp/127.0.0.1:7447`.
+    pub listen: Vec<String>,
+    /// Endpoints to dial. One dialer per edge: of two agents only the lower id dials.
+    pub connect: Vec<String>,
+    /// Multicast + gossip scouting (compose); off for tests and explicit endpoints.
+    pub scouting: bool,
+    /// Optional zenoh JSON5 config file, applied before these settings.
+    pub config_file: Option<PathBuf>,
+    /// Link lease, the failure-detection time.
+    pub lease_ms: u64,
+}
+
+impl Default for NetOptions {
+    fn default() -> Self {
+        Self {
+            listen: Vec::new(),
+            connect: Vec::new(),
+            scouting: false,
+            config_file: None,
+            lease_ms: 1000,
+        }
+    }
+}
+
+/// A configuration zenoh refused.
+#[derive(Debug, Error)]
+#[error("zenoh config {key}: {reason}")]
+pub struct NetError {
+    key: String,
+    reason: String,
+}
+
+fn set(c: &mut zenoh::Config, key: &str, json5: &str) -> Result<(), NetError> {
+    c.insert_json5(key, json5).map_err(|e| NetError {
+        key: key.to_owned(),
+        reason: e.to_string(),
+    })
+}
+
+fn endpoints(list: &[String]) -> String {
+    let quoted: Vec<String> = list.iter().map(|e| format!("{e:?}")).collect();
+    format!("[{}]", quoted.join(","))
+}
+
+/// Builds the zenoh config of one process.
+pub fn zenoh_config(opts: &NetOptions) -> Result<zenoh::Config, NetError> {
+    let mut c = match &opts.config_file {
+        Some(path) => zenoh::Config::from_file(path).map_err(|e| NetError {
+            key: path.display().to_string(),
+            reason: e.to_string(),
+        })?,
+        None => zenoh::Config::default(),
+    };
+    set(&mut c, "mode", r#""peer""#)?;
+    // One lease everywhere: each side times out on the remote's announced lease.
+    set(
+        &mut c,
+        "transport/link/tx/lease",
+        &opts.lease_ms.to_string(),
+    )?;
+    set(&mut c, "transport/link/tx/keep_alive", "4")?;
+    // Default 10 s, and connects are serialised: one dead peer would stall the others.
+    set(&mut c, "transport/unicast/open_timeout", "1000")?;
+    set(&mut c, "transport/unicast/accept_timeout", "1000")?;
+    set(
+        &mut c,
+        "connect/retry",
+        "{period_init_ms: 100, period_max_ms: 500, period_increase_factor: 2}",
+    )?;
+    // Nothing legitimate is near this size; the 1 GiB default invites memory exhaustion.
+    set(&mut c, "transport/link/rx/max_message_size", "1048576")?;
+    set(
+        &mut c,
+        "scouting/multicast/enabled",
+        if opts.scouting { "true" } else { "false" },
+    )?;
+    if opts.scouting {
+        // Only one side of each pair dials (mutual dialing + a cut stalls unrelated peers).
+        set(
+            &mut c,
+            "scouting/multicast/autoconnect_strategy",
+            r#"{peer: {to_router: "always", to_peer: "greater-zid"}}"#,
+        )?;
+        set(
+            &mut c,
+            "scouting/gossip/autoconnect_strategy",
+            r#"{peer: {to_router: "always", to_peer: "greater-zid"}}"#,
+        )?;
+    } else {
+        set(&mut c, "scouting/gossip/enabled", "false")?;
+    }
+    if !opts.listen.is_empty() {
+        set(&mut c, "listen/endpoints", &endpoints(&opts.listen))?;
+    }
+    if !opts.connect.is_empty() {
+        set(&mut c, "connect/endpoints", &endpoints(&opts.connect))?;
+    }
+    Ok(c)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn builds_a_peer_config_and_refuses_bad_endpoints() {
+        let ok = NetOptions {
+            listen: vec!["tcp/127.0.0.1:0".into()],
+            ..NetOptions::default()
+        };
+        let c = zenoh_config(&ok).unwrap();
+        let text = format!("{c}");
+        assert!(text.contains("\"peer\""), "{text}");
+        let bad = NetOptions {
+            connect: vec!["nonsense".into()],
+            ..NetOptions::default()
+        };
+        assert!(zenoh_config(&bad).is_err());
+    }
+}

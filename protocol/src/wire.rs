@@ -1,0 +1,512 @@
+//! Wire types and the one validating decode path.
+//!
+//! Every message carries the protocol version `v`. Decoders check, in order: size cap,
+//! JSON shape, version, sender id in the key == id in the payload, addressee, dimensions
+//! from the run spec, finiteness, and the round window. A failure is a [`Reject`] reason,
+//! counted in [`RejectCounters`]; a rejected message is never used.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use marl_core::RunConfig;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+/// Version of this contract; a message of another version is rejected.
+pub const PROTOCOL_VERSION: u32 = 1;
+
+/// Timing of a run (all in milliseconds).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Timing {
+    /// How long an agent waits for its neighbours' gossip in a round.
+    pub gossip_deadline_ms: u64,
+    /// How long the plant waits for actions before a missing one reads 0.
+    pub action_deadline_ms: u64,
+    /// Fixed control period; 0 = as fast as the barrier allows (training).
+    pub period_ms: u64,
+    /// How long the plant waits for every agent to be alive before round 0.
+    pub start_timeout_ms: u64,
+}
+
+impl Default for Timing {
+    fn default() -> Self {
+        Self {
+            gossip_deadline_ms: 400,
+            action_deadline_ms: 1000,
+            period_ms: 0,
+            start_timeout_ms: 30_000,
+        }
+    }
+}
+
+/// The run spec the plant serves: all an agent needs besides its id.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunSpec {
+    /// Protocol version.
+    pub v: u32,
+    /// Run id (the key prefix).
+    pub run: String,
+    /// The algorithm's configuration (N, seed, presets, stepsizes, topology).
+    pub config: RunConfig,
+    /// Deadlines and pacing.
+    pub timing: Timing,
+    /// Agents checkpoint every this many rounds.
+    pub checkpoint_every: u64,
+}
+
+/// What the plant publishes on its `plant` key.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum PlantMsg {
+    /// "Act in state `s` for round `round`": bootstrapping, and after a plant restart.
+    Prompt {
+        /// Protocol version.
+        v: u32,
+        /// Round whose action is asked for.
+        round: u64,
+        /// The state.
+        s: f64,
+    },
+    /// Round `round` was applied: `(s_k, a_k, m_k) -> s_{k+1}`. Agents answer with
+    /// their action for round `round + 1`.
+    Step {
+        /// Protocol version.
+        v: u32,
+        /// Round k.
+        round: u64,
+        /// State `s_k`.
+        s: f64,
+        /// Joint action `a_k` as applied (a missing agent's reads 0).
+        actions: Vec<f64>,
+        /// Policy means `m_k` (0 for a missing agent).
+        means: Vec<f64>,
+        /// Next state `s_{k+1}`.
+        s_next: f64,
+        /// Agents whose action was missing this round.
+        missing: Vec<usize>,
+    },
+}
+
+impl PlantMsg {
+    /// Round of the message.
+    pub fn round(&self) -> u64 {
+        match self {
+            Self::Prompt { round, .. } | Self::Step { round, .. } => *round,
+        }
+    }
+}
+
+/// Agent i's private reward `r_{k+1}^i` for round k.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RewardMsg {
+    /// Protocol version.
+    pub v: u32,
+    /// Round k.
+    pub round: u64,
+    /// Agent id.
+    pub agent: usize,
+    /// The reward.
+    pub reward: f64,
+}
+
+/// Agent i's action for a round.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActionMsg {
+    /// Protocol version.
+    pub v: u32,
+    /// Round the action is for.
+    pub round: u64,
+    /// Agent id.
+    pub agent: usize,
+    /// Sampled action.
+    pub a: f64,
+    /// Policy mean it was drawn around.
+    pub eta: f64,
+}
+
+/// Agent `from`'s critic after its local TD step, for round `round`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GossipMsg {
+    /// Protocol version.
+    pub v: u32,
+    /// Round.
+    pub round: u64,
+    /// Sender id.
+    pub from: usize,
+    /// Sender's intended degree this round (Metropolis weights).
+    pub degree: usize,
+    /// `wt_from`.
+    pub w: Vec<f64>,
+}
+
+/// Why a message was refused.
+#[derive(Clone, Copy, Debug, Error, PartialEq, Eq)]
+pub enum Reject {
+    /// Larger than the cap for its kind.
+    #[error("payload too large")]
+    TooLarge,
+    /// Not valid JSON of the expected shape.
+    #[error("malformed payload")]
+    Malformed,
+    /// Another protocol version.
+    #[error("wrong protocol version")]
+    Version,
+    /// Id in the key differs from the id in the payload, or names no agent of the run.
+    #[error("sender id does not match its key")]
+    Sender,
+    /// Addressed to someone else.
+    #[error("not addressed to this receiver")]
+    Addressee,
+    /// Wrong vector length or degree for the run.
+    #[error("wrong dimension")]
+    Dimension,
+    /// NaN or infinite number.
+    #[error("non-finite number")]
+    NonFinite,
+    /// Round older than the window.
+    #[error("stale round")]
+    Stale,
+    /// Round ahead of the window.
+    #[error("future round")]
+    Future,
+}
+
+impl Reject {
+    /// Every reason, in counter order.
+    pub const ALL: [Reject; 9] = [
+        Reject::TooLarge,
+        Reject::Malformed,
+        Reject::Version,
+        Reject::Sender,
+        Reject::Addressee,
+        Reject::Dimension,
+        Reject::NonFinite,
+        Reject::Stale,
+        Reject::Future,
+    ];
+
+    /// Metric label.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::TooLarge => "too_large",
+            Self::Malformed => "malformed",
+            Self::Version => "version",
+            Self::Sender => "sender",
+            Self::Addressee => "addressee",
+            Self::Dimension => "dimension",
+            Self::NonFinite => "non_finite",
+            Self::Stale => "stale",
+            Self::Future => "future",
+        }
+    }
+
+    fn index(self) -> usize {
+        Self::ALL.iter().position(|r| *r == self).expect("listed")
+    }
+}
+
+/// Rejections counted by reason (lock-free; shared between zenoh callbacks and readers).
+#[derive(Debug, Default)]
+pub struct RejectCounters([AtomicU64; 9]);
+
+impl RejectCounters {
+    /// Counts one rejection.
+    pub fn count(&self, r: Reject) -> u64 {
+        self.0[r.index()].fetch_add(1, Ordering::Relaxed) + 1
+    }
+    /// `(reason, count)` for every reason.
+    pub fn snapshot(&self) -> Vec<(&'static str, u64)> {
+        Reject::ALL
+            .iter()
+            .map(|r| (r.as_str(), self.0[r.index()].load(Ordering::Relaxed)))
+            .collect()
+    }
+    /// Total rejections.
+    pub fn total(&self) -> u64 {
+        self.0.iter().map(|c| c.load(Ordering::Relaxed)).sum()
+    }
+}
+
+/// Serialises any wire message.
+pub fn encode<T: Serialize>(msg: &T) -> Vec<u8> {
+    serde_json::to_vec(msg).expect("wire types always serialise")
+}
+
+/// Bytes a JSON float can take at most (sign, 17 digits, point, exponent, comma).
+const FLOAT_BYTES: usize = 26;
+
+fn parse<'a, T: Deserialize<'a>>(bytes: &'a [u8], cap: usize) -> Result<T, Reject> {
+    if bytes.len() > cap {
+        return Err(Reject::TooLarge);
+    }
+    serde_json::from_slice(bytes).map_err(|e| {
+        // JSON has no NaN or infinity: a sender that tries writes a token serde refuses,
+        // or a number out of f64's range. Count those as what they are.
+        let text = String::from_utf8_lossy(bytes);
+        if e.to_string().contains("out of range")
+            || text.contains("NaN")
+            || text.contains("Infinity")
+        {
+            Reject::NonFinite
+        } else {
+            Reject::Malformed
+        }
+    })
+}
+
+fn version(v: u32) -> Result<(), Reject> {
+    if v == PROTOCOL_VERSION {
+        Ok(())
+    } else {
+        Err(Reject::Version)
+    }
+}
+
+fn finite(xs: impl IntoIterator<Item = f64>) -> Result<(), Reject> {
+    if xs.into_iter().all(f64::is_finite) {
+        Ok(())
+    } else {
+        Err(Reject::NonFinite)
+    }
+}
+
+/// Accepted rounds `[now - behind, now + ahead]`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Window {
+    /// Current round.
+    pub now: u64,
+    /// Rounds behind still accepted.
+    pub behind: u64,
+    /// Rounds ahead accepted.
+    pub ahead: u64,
+}
+
+impl Window {
+    fn check(self, round: u64) -> Result<(), Reject> {
+        if round + self.behind < self.now {
+            Err(Reject::Stale)
+        } else if round > self.now + self.ahead {
+            Err(Reject::Future)
+        } else {
+            Ok(())
+        }
+    }
+}
+
+/// Decodes gossip received on key `gossip/<key_from>/<key_to>` by agent `me` of a run with
+/// `n` agents and critic dimension `k`.
+pub fn decode_gossip(
+    bytes: &[u8],
+    key_from: usize,
+    key_to: usize,
+    me: usize,
+    n: usize,
+    k: usize,
+    window: Window,
+) -> Result<GossipMsg, Reject> {
+    let msg: GossipMsg = parse(bytes, 256 + FLOAT_BYTES * k)?;
+    version(msg.v)?;
+    if msg.from != key_from || key_from >= n || key_from == me {
+        return Err(Reject::Sender);
+    }
+    if key_to != me {
+        return Err(Reject::Addressee);
+    }
+    if msg.w.len() != k || msg.degree >= n {
+        return Err(Reject::Dimension);
+    }
+    finite(msg.w.iter().copied())?;
+    window.check(msg.round)?;
+    Ok(msg)
+}
+
+/// Decodes an action received on key `action/<key_agent>`.
+pub fn decode_action(
+    bytes: &[u8],
+    key_agent: usize,
+    n: usize,
+    window: Window,
+) -> Result<ActionMsg, Reject> {
+    let msg: ActionMsg = parse(bytes, 512)?;
+    version(msg.v)?;
+    if msg.agent != key_agent || key_agent >= n {
+        return Err(Reject::Sender);
+    }
+    finite([msg.a, msg.eta])?;
+    window.check(msg.round)?;
+    Ok(msg)
+}
+
+/// Decodes the plant's message for a run with `n` agents.
+pub fn decode_plant(bytes: &[u8], n: usize) -> Result<PlantMsg, Reject> {
+    let msg: PlantMsg = parse(bytes, 1024 + 2 * FLOAT_BYTES * n + 8 * n)?;
+    match &msg {
+        PlantMsg::Prompt { v, s, .. } => {
+            version(*v)?;
+            finite([*s])?;
+        }
+        PlantMsg::Step {
+            v,
+            s,
+            actions,
+            means,
+            s_next,
+            missing,
+            ..
+        } => {
+            version(*v)?;
+            if actions.len() != n || means.len() != n || missing.iter().any(|&m| m >= n) {
+                return Err(Reject::Dimension);
+            }
+            finite(actions.iter().chain(means).chain([s, s_next]).copied())?;
+        }
+    }
+    Ok(msg)
+}
+
+/// Decodes agent `me`'s reward received on key `reward/<key_agent>`.
+pub fn decode_reward(bytes: &[u8], key_agent: usize, me: usize) -> Result<RewardMsg, Reject> {
+    let msg: RewardMsg = parse(bytes, 512)?;
+    version(msg.v)?;
+    if msg.agent != key_agent || key_agent != me {
+        return Err(Reject::Addressee);
+    }
+    finite([msg.reward])?;
+    Ok(msg)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn gossip(round: u64, from: usize, w: Vec<f64>) -> Vec<u8> {
+        encode(&GossipMsg {
+            v: PROTOCOL_VERSION,
+            round,
+            from,
+            degree: 2,
+            w,
+        })
+    }
+    const W: Window = Window {
+        now: 10,
+        behind: 0,
+        ahead: 1,
+    };
+
+    #[test]
+    fn gossip_is_validated_field_by_field() {
+        let ok = gossip(10, 1, vec![0.5, -1.25, 3.0]);
+        assert_eq!(
+            decode_gossip(&ok, 1, 0, 0, 4, 3, W).unwrap().w,
+            vec![0.5, -1.25, 3.0]
+        );
+        assert_eq!(decode_gossip(&ok, 2, 0, 0, 4, 3, W), Err(Reject::Sender));
+        assert_eq!(decode_gossip(&ok, 1, 3, 0, 4, 3, W), Err(Reject::Addressee));
+        assert_eq!(decode_gossip(&ok, 1, 0, 0, 4, 4, W), Err(Reject::Dimension));
+        assert_eq!(
+            decode_gossip(&gossip(9, 1, vec![0.0; 3]), 1, 0, 0, 4, 3, W),
+            Err(Reject::Stale)
+        );
+        assert_eq!(
+            decode_gossip(&gossip(12, 1, vec![0.0; 3]), 1, 0, 0, 4, 3, W),
+            Err(Reject::Future)
+        );
+        assert_eq!(
+            decode_gossip(&gossip(11, 1, vec![0.0; 3]), 1, 0, 0, 4, 3, W)
+                .unwrap()
+                .round,
+            11
+        );
+        let nan = br#"{"v":1,"round":10,"from":1,"degree":2,"w":[NaN,0,0]}"#;
+        assert_eq!(decode_gossip(nan, 1, 0, 0, 4, 3, W), Err(Reject::NonFinite));
+        let inf = br#"{"v":1,"round":10,"from":1,"degree":2,"w":[1e999,0,0]}"#;
+        assert_eq!(decode_gossip(inf, 1, 0, 0, 4, 3, W), Err(Reject::NonFinite));
+        assert_eq!(
+            decode_gossip(b"{not json", 1, 0, 0, 4, 3, W),
+            Err(Reject::Malformed)
+        );
+        assert_eq!(
+            decode_gossip(&vec![b' '; 1 << 20], 1, 0, 0, 4, 3, W),
+            Err(Reject::TooLarge)
+        );
+        let v2 = encode(&GossipMsg {
+            v: 2,
+            round: 10,
+            from: 1,
+            degree: 2,
+            w: vec![0.0; 3],
+        });
+        assert_eq!(decode_gossip(&v2, 1, 0, 0, 4, 3, W), Err(Reject::Version));
+    }
+
+    #[test]
+    fn floats_round_trip_exactly() {
+        let w: Vec<f64> = (0..2000)
+            .map(|i| ((i as f64) * 0.7311).sin() / 3.0 + 1e-300 * i as f64)
+            .collect();
+        let back = decode_gossip(&gossip(10, 1, w.clone()), 1, 0, 0, 4, w.len(), W).unwrap();
+        assert!(
+            w.iter()
+                .zip(&back.w)
+                .all(|(a, b)| a.to_bits() == b.to_bits())
+        );
+    }
+
+    #[test]
+    fn plant_and_action_messages_are_checked() {
+        let step = PlantMsg::Step {
+            v: 1,
+            round: 3,
+            s: 0.1,
+            actions: vec![0.0; 2],
+            means: vec![0.0; 2],
+            s_next: 0.2,
+            missing: vec![],
+        };
+        assert_eq!(decode_plant(&encode(&step), 2).unwrap(), step);
+        assert_eq!(decode_plant(&encode(&step), 3), Err(Reject::Dimension));
+        let act = encode(&ActionMsg {
+            v: 1,
+            round: 5,
+            agent: 1,
+            a: 0.3,
+            eta: 0.2,
+        });
+        assert!(
+            decode_action(
+                &act,
+                1,
+                2,
+                Window {
+                    now: 5,
+                    behind: 0,
+                    ahead: 0
+                }
+            )
+            .is_ok()
+        );
+        assert_eq!(
+            decode_action(
+                &act,
+                0,
+                2,
+                Window {
+                    now: 5,
+                    behind: 0,
+                    ahead: 0
+                }
+            ),
+            Err(Reject::Sender)
+        );
+        let counters = RejectCounters::default();
+        counters.count(Reject::Stale);
+        counters.count(Reject::Stale);
+        assert_eq!(counters.total(), 2);
+        assert!(counters.snapshot().contains(&("stale", 2)));
+    }
+}

@@ -1,0 +1,540 @@
+//! `netmarl plant`, `netmarl agent`, `netmarl up`: argument parsing and process
+//! composition for the networked runtime. The roles themselves live in `env-sim` and
+//! `agent-daemon`; this module only turns flags into their options.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use marl_core::config::{ActorKind, CriticPreset, RewardSign, RunConfig, TopologySpec, WeightRule};
+use protocol::{NetOptions, PROTOCOL_VERSION, RunSpec, Timing};
+use tracing::info;
+
+/// Zenoh networking flags shared by every role.
+#[derive(Debug, Clone, Args)]
+pub struct NetArgs {
+    /// Endpoint to listen on (repeatable), e.g. tcp/127.0.0.1:7447.
+    #[arg(short = 'l', long = "listen")]
+    listen: Vec<String>,
+    /// Endpoint to dial (repeatable). Of two agents only the lower id dials.
+    #[arg(short = 'e', long = "connect")]
+    connect: Vec<String>,
+    /// Discover peers by multicast + gossip scouting (containers); off by default.
+    #[arg(long, env = "NETMARL_SCOUTING")]
+    scouting: bool,
+    /// Zenoh JSON5 config file applied before netmarl's settings.
+    #[arg(long = "zenoh-config", env = "NETMARL_ZENOH_CONFIG")]
+    zenoh_config: Option<PathBuf>,
+    /// Link lease in ms (failure detection time); use one value everywhere.
+    #[arg(long, default_value_t = 1000)]
+    lease_ms: u64,
+}
+
+impl NetArgs {
+    fn options(&self) -> NetOptions {
+        NetOptions {
+            listen: self.listen.clone(),
+            connect: self.connect.clone(),
+            scouting: self.scouting,
+            config_file: self.zenoh_config.clone(),
+            lease_ms: self.lease_ms,
+        }
+    }
+}
+
+/// The run spec the plant serves.
+#[derive(Debug, Clone, Args)]
+pub struct SpecArgs {
+    /// Run id: the key prefix `netmarl/<run>/`.
+    #[arg(long, default_value = "default", env = "NETMARL_RUN")]
+    run: String,
+    /// Number of agents.
+    #[arg(long, default_value_t = 20)]
+    n: usize,
+    /// Run seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Critic preset: compat or paper.
+    #[arg(long, default_value = "compat")]
+    critic: CriticPreset,
+    /// Actor: epg, spg or natural.
+    #[arg(long, default_value = "epg")]
+    actor: ActorKind,
+    /// Consensus weights: uniform or metropolis.
+    #[arg(long, default_value = "uniform")]
+    weights: WeightRule,
+    /// Intended graph: random, full, ring or `0-1,1-2,...`.
+    #[arg(long, default_value = "random")]
+    topology: TopologySpec,
+    /// Reward sign: cost or paper-literal.
+    #[arg(long, default_value = "cost")]
+    reward: RewardSign,
+    /// Stepsize offset t0.
+    #[arg(long, default_value_t = 1000.0)]
+    t0: f64,
+    /// Gossip deadline per round, ms.
+    #[arg(long, default_value_t = Timing::default().gossip_deadline_ms)]
+    gossip_deadline_ms: u64,
+    /// Action deadline per round, ms (a missing action reads 0).
+    #[arg(long, default_value_t = Timing::default().action_deadline_ms)]
+    action_deadline_ms: u64,
+    /// Fixed control period in ms; 0 = as fast as the barrier allows.
+    #[arg(long, default_value_t = 0)]
+    period_ms: u64,
+    /// How long the plant waits for every agent before round 0, ms.
+    #[arg(long, default_value_t = Timing::default().start_timeout_ms)]
+    start_timeout_ms: u64,
+    /// Checkpoint every this many rounds.
+    #[arg(long, default_value_t = 100)]
+    checkpoint_every: u64,
+}
+
+impl SpecArgs {
+    fn spec(&self) -> Result<RunSpec> {
+        let config = RunConfig {
+            seed: self.seed,
+            n: self.n,
+            critic: self.critic,
+            actor: self.actor,
+            weights: self.weights,
+            topology: self.topology.clone(),
+            reward: self.reward,
+            t0: self.t0,
+            ..RunConfig::default()
+        };
+        config.validate().context("invalid run configuration")?;
+        protocol::Keys::new(&self.run)?;
+        if self.action_deadline_ms <= self.gossip_deadline_ms {
+            bail!(
+                "--action-deadline-ms ({}) must exceed --gossip-deadline-ms ({}): agents answer after their gossip wait",
+                self.action_deadline_ms,
+                self.gossip_deadline_ms
+            );
+        }
+        if self.checkpoint_every == 0 {
+            bail!("--checkpoint-every must be at least 1");
+        }
+        Ok(RunSpec {
+            v: PROTOCOL_VERSION,
+            run: self.run.clone(),
+            config,
+            timing: Timing {
+                gossip_deadline_ms: self.gossip_deadline_ms,
+                action_deadline_ms: self.action_deadline_ms,
+                period_ms: self.period_ms,
+                start_timeout_ms: self.start_timeout_ms,
+            },
+            checkpoint_every: self.checkpoint_every,
+        })
+    }
+}
+
+/// `netmarl plant`.
+#[derive(Debug, Args)]
+pub struct PlantArgs {
+    #[command(flatten)]
+    spec: SpecArgs,
+    #[command(flatten)]
+    net: NetArgs,
+    /// Directory for the plant checkpoint.
+    #[arg(long, default_value = "netmarl-data", env = "NETMARL_DATA_DIR")]
+    data_dir: PathBuf,
+    /// Address of /healthz, /metrics, /state.
+    #[arg(long)]
+    http: Option<SocketAddr>,
+    /// Stop after this many rounds.
+    #[arg(long)]
+    rounds: Option<u64>,
+}
+
+/// `netmarl agent`.
+#[derive(Debug, Args)]
+pub struct AgentArgs {
+    /// Agent id, 0..N.
+    #[arg(long)]
+    id: usize,
+    /// Run id.
+    #[arg(long, default_value = "default", env = "NETMARL_RUN")]
+    run: String,
+    #[command(flatten)]
+    net: NetArgs,
+    /// Directory for the agent checkpoint.
+    #[arg(long, default_value = "netmarl-data", env = "NETMARL_DATA_DIR")]
+    data_dir: PathBuf,
+    /// Address of /healthz, /metrics, /state.
+    #[arg(long)]
+    http: Option<SocketAddr>,
+    /// How long to wait for the plant's run spec, seconds.
+    #[arg(long, default_value_t = 60)]
+    spec_timeout_s: u64,
+}
+
+/// Resolves on Ctrl-C or SIGTERM (docker's stop signal).
+pub async fn shutdown_signal() {
+    let ctrl_c = tokio::signal::ctrl_c();
+    #[cfg(unix)]
+    {
+        let mut term =
+            match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                Ok(t) => t,
+                Err(_) => return std::future::pending().await,
+            };
+        tokio::select! {
+            _ = ctrl_c => {}
+            _ = term.recv() => {}
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = ctrl_c.await;
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")
+}
+
+/// `netmarl plant`.
+pub fn plant(args: PlantArgs) -> Result<ExitCode> {
+    let opts = env_sim::PlantOptions {
+        spec: args.spec.spec()?,
+        net: args.net.options(),
+        data_dir: args.data_dir,
+        http: args.http,
+        rounds: args.rounds,
+    };
+    let view = runtime()?
+        .block_on(env_sim::run(opts, shutdown_signal()))
+        .context("plant failed")?;
+    info!(
+        rounds = view.rounds_run,
+        round = view.round,
+        missing = view.missing_actions,
+        "plant stopped"
+    );
+    // The final state, one JSON line on stdout, for scripts and tests.
+    println!("{}", serde_json::to_string(&view)?);
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `netmarl agent`.
+pub fn agent(args: AgentArgs) -> Result<ExitCode> {
+    let opts = agent_daemon::AgentOptions {
+        id: args.id,
+        run: args.run,
+        net: args.net.options(),
+        data_dir: args.data_dir,
+        http: args.http,
+        spec_timeout: Duration::from_secs(args.spec_timeout_s),
+    };
+    runtime()?
+        .block_on(agent_daemon::run(opts, shutdown_signal()))
+        .context("agent failed")?;
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `netmarl up`.
+#[derive(Debug, Args)]
+pub struct UpArgs {
+    #[command(flatten)]
+    spec: SpecArgs,
+    /// Stop after this many rounds (default: until Ctrl-C).
+    #[arg(long)]
+    rounds: Option<u64>,
+    /// Run every role as its own OS process instead of one process with N+1 sessions.
+    #[arg(long)]
+    processes: bool,
+    /// First zenoh port: the plant listens on it, agent i on base + 1 + i (127.0.0.1).
+    #[arg(long, default_value_t = 17447)]
+    base_port: u16,
+    /// First HTTP port: the plant's /state on it, agent i's on http_port + 1 + i.
+    #[arg(long, default_value_t = 18080)]
+    http_port: u16,
+    /// Data directory (checkpoints); a rerun resumes from it.
+    #[arg(long, default_value = "netmarl-data")]
+    data_dir: PathBuf,
+    /// Delete the data directory's checkpoints first.
+    #[arg(long)]
+    fresh: bool,
+}
+
+struct Layout {
+    plant_listen: String,
+    agent_listen: Vec<String>,
+    agent_connect: Vec<Vec<String>>,
+    plant_http: SocketAddr,
+    agent_http: Vec<SocketAddr>,
+}
+
+fn layout(n: usize, base: u16, http: u16) -> Result<Layout> {
+    if base as usize + n + 1 > u16::MAX as usize || http as usize + n + 1 > u16::MAX as usize {
+        bail!("ports run past 65535 for {n} agents: lower --base-port / --http-port");
+    }
+    let ep = |p: usize| format!("tcp/127.0.0.1:{p}");
+    let plant_listen = ep(base as usize);
+    let agent_listen: Vec<String> = (0..n).map(|i| ep(base as usize + 1 + i)).collect();
+    // One dialer per edge: agent i dials the plant and every agent j > i.
+    let agent_connect = (0..n)
+        .map(|i| {
+            std::iter::once(plant_listen.clone())
+                .chain((i + 1..n).map(|j| agent_listen[j].clone()))
+                .collect()
+        })
+        .collect();
+    let addr = |p: usize| SocketAddr::from(([127, 0, 0, 1], p as u16));
+    Ok(Layout {
+        plant_listen,
+        agent_listen,
+        agent_connect,
+        plant_http: addr(http as usize),
+        agent_http: (0..n).map(|i| addr(http as usize + 1 + i)).collect(),
+    })
+}
+
+fn prepare_data_dir(dir: &Path, spec: &RunSpec, fresh: bool) -> Result<()> {
+    let spec_file = dir.join("run-spec.json");
+    if fresh && dir.exists() {
+        for entry in
+            std::fs::read_dir(dir).with_context(|| format!("cannot read {}", dir.display()))?
+        {
+            let p = entry?.path();
+            if p.extension()
+                .is_some_and(|e| e == "ckpt" || e == "prev" || e == "tmp")
+                || p == spec_file
+            {
+                std::fs::remove_file(&p)
+                    .with_context(|| format!("cannot remove {}", p.display()))?;
+            }
+        }
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let text = serde_json::to_string_pretty(spec)?;
+    if let Ok(old) = std::fs::read_to_string(&spec_file)
+        && serde_json::from_str::<RunSpec>(&old).ok().as_ref() != Some(spec)
+    {
+        bail!(
+            "{} holds checkpoints of another run spec; rerun with --fresh or another --data-dir",
+            dir.display()
+        );
+    }
+    std::fs::write(&spec_file, text)
+        .with_context(|| format!("cannot write {}", spec_file.display()))?;
+    Ok(())
+}
+
+/// `netmarl up`: the plant and N agents on loopback.
+pub fn up(args: UpArgs) -> Result<ExitCode> {
+    let spec = args.spec.spec()?;
+    let n = spec.config.n;
+    let l = layout(n, args.base_port, args.http_port)?;
+    prepare_data_dir(&args.data_dir, &spec, args.fresh)?;
+    println!(
+        "netmarl up: run `{}`, seed {}, N = {n}, critic {}, actor {}, weights {}, topology {}, reward {}, {} mode",
+        spec.run,
+        spec.config.seed,
+        spec.config.critic,
+        spec.config.actor,
+        spec.config.weights,
+        spec.config.topology,
+        spec.config.reward,
+        if args.processes {
+            "multi-process"
+        } else {
+            "embedded"
+        },
+    );
+    println!(
+        "  plant:  http://{}/state   (zenoh {})",
+        l.plant_http, l.plant_listen
+    );
+    println!(
+        "  agents: http://{}/state … http://{}/state",
+        l.agent_http[0],
+        l.agent_http[n - 1]
+    );
+    println!(
+        "  data:   {} (checkpoints; a rerun resumes, --fresh starts over)",
+        args.data_dir.display()
+    );
+    println!("  progress is logged by the plant every second; Ctrl-C stops everything gracefully");
+    if args.processes {
+        up_processes(&args, &spec, &l)
+    } else {
+        up_embedded(&args, spec, &l)
+    }
+}
+
+fn up_embedded(args: &UpArgs, spec: RunSpec, l: &Layout) -> Result<ExitCode> {
+    let rt = runtime()?;
+    rt.block_on(async {
+        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
+            let _ = rx.wait_for(|s| *s).await;
+        };
+        let mut agents = Vec::new();
+        for i in 0..spec.config.n {
+            let opts = agent_daemon::AgentOptions {
+                id: i,
+                run: spec.run.clone(),
+                net: NetOptions { listen: vec![l.agent_listen[i].clone()], connect: l.agent_connect[i].clone(), ..NetOptions::default() },
+                data_dir: args.data_dir.clone(),
+                http: Some(l.agent_http[i]),
+                spec_timeout: Duration::from_secs(60),
+            };
+            agents.push(tokio::spawn(agent_daemon::run(opts, stopped(stop_rx.clone()))));
+        }
+        let plant_opts = env_sim::PlantOptions {
+            spec,
+            net: NetOptions { listen: vec![l.plant_listen.clone()], ..NetOptions::default() },
+            data_dir: args.data_dir.clone(),
+            http: Some(l.plant_http),
+            rounds: args.rounds,
+        };
+        let plant = tokio::spawn(env_sim::run(plant_opts, stopped(stop_rx.clone())));
+        tokio::pin!(plant);
+        let plant_result = tokio::select! {
+            r = &mut plant => r,
+            () = shutdown_signal() => {
+                eprintln!("stopping: checkpointing every agent and the plant");
+                let _ = stop_tx.send(true);
+                plant.await
+            }
+        };
+        let _ = stop_tx.send(true);
+        let mut failed = false;
+        match plant_result {
+            Ok(Ok(view)) => println!("plant: {} rounds run (round {}), averaged reward over the last 100 rounds {:.4}, missing actions {}", view.rounds_run, view.round, view.mean_reward_window, view.missing_actions),
+            Ok(Err(e)) => { eprintln!("error: plant: {e:#}"); failed = true; }
+            Err(e) => { eprintln!("error: plant task: {e}"); failed = true; }
+        }
+        for (i, a) in agents.into_iter().enumerate() {
+            match a.await {
+                Ok(Ok(())) => {}
+                Ok(Err(e)) => { eprintln!("error: agent {i}: {e:#}"); failed = true; }
+                Err(e) => { eprintln!("error: agent {i} task: {e}"); failed = true; }
+            }
+        }
+        Ok(if failed { ExitCode::FAILURE } else { ExitCode::SUCCESS })
+    })
+}
+
+fn up_processes(args: &UpArgs, spec: &RunSpec, l: &Layout) -> Result<ExitCode> {
+    let exe = std::env::current_exe().context("cannot find the netmarl binary")?;
+    let s = &args.spec;
+    let mut plant_cmd = std::process::Command::new(&exe);
+    plant_cmd.arg("plant").args([
+        "--run",
+        &spec.run,
+        "--n",
+        &s.n.to_string(),
+        "--seed",
+        &s.seed.to_string(),
+    ]);
+    plant_cmd.args([
+        "--critic",
+        &s.critic.to_string(),
+        "--actor",
+        &s.actor.to_string(),
+        "--weights",
+        &s.weights.to_string(),
+    ]);
+    plant_cmd.args([
+        "--topology",
+        &s.topology.to_string(),
+        "--reward",
+        &s.reward.to_string(),
+        "--t0",
+        &s.t0.to_string(),
+    ]);
+    plant_cmd.args([
+        "--gossip-deadline-ms",
+        &s.gossip_deadline_ms.to_string(),
+        "--action-deadline-ms",
+        &s.action_deadline_ms.to_string(),
+    ]);
+    plant_cmd.args([
+        "--period-ms",
+        &s.period_ms.to_string(),
+        "--start-timeout-ms",
+        &s.start_timeout_ms.to_string(),
+        "--checkpoint-every",
+        &s.checkpoint_every.to_string(),
+    ]);
+    plant_cmd
+        .args([
+            "--listen",
+            &l.plant_listen,
+            "--http",
+            &l.plant_http.to_string(),
+        ])
+        .arg("--data-dir")
+        .arg(&args.data_dir);
+    if let Some(r) = args.rounds {
+        plant_cmd.args(["--rounds", &r.to_string()]);
+    }
+    let mut children = Vec::new();
+    for i in 0..spec.config.n {
+        let mut c = std::process::Command::new(&exe);
+        c.args([
+            "agent",
+            "--id",
+            &i.to_string(),
+            "--run",
+            &spec.run,
+            "--listen",
+            &l.agent_listen[i],
+            "--http",
+            &l.agent_http[i].to_string(),
+        ]);
+        for e in &l.agent_connect[i] {
+            c.args(["--connect", e]);
+        }
+        c.arg("--data-dir").arg(&args.data_dir);
+        children.push(
+            c.spawn()
+                .with_context(|| format!("cannot start agent {i}"))?,
+        );
+    }
+    let mut plant = plant_cmd.spawn().context("cannot start the plant")?;
+    let rt = runtime()?;
+    let interrupted = rt.block_on(async {
+        let wait_plant = tokio::task::spawn_blocking(move || plant.wait());
+        tokio::select! {
+            r = wait_plant => { let _ = r; false }
+            () = shutdown_signal() => true,
+        }
+    });
+    if interrupted {
+        eprintln!("stopping: SIGTERM to every process");
+    }
+    // SIGTERM: each daemon checkpoints and closes its session.
+    let mut all = children;
+    for c in &all {
+        let _ = std::process::Command::new("kill")
+            .args(["-TERM", &c.id().to_string()])
+            .status();
+    }
+    let mut failed = false;
+    for c in &mut all {
+        match c.wait() {
+            Ok(s) if s.success() => {}
+            Ok(s) => {
+                eprintln!("error: a process exited with {s}");
+                failed = true;
+            }
+            Err(e) => {
+                eprintln!("error: waiting for a process: {e}");
+                failed = true;
+            }
+        }
+    }
+    Ok(if failed {
+        ExitCode::FAILURE
+    } else {
+        ExitCode::SUCCESS
+    })
+}

@@ -1,0 +1,833 @@
+//! Multi-process tests of the networked runtime: real `netmarl plant` / `netmarl agent`
+//! processes talking zenoh over loopback (one integration-test binary for the network).
+//!
+//! Every wait is bounded; no assertion is on speed. The link-cut test needs root and
+//! iptables (CI runs as root); set NETMARL_SKIP_IPTABLES=1 to skip only that test.
+
+use std::io::{Read, Write};
+use std::net::{SocketAddr, TcpStream};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use marl_core::config::{CriticPreset, RunConfig, TopologySpec, WeightRule};
+use marl_core::{Model, NetworkedSim};
+use serde_json::Value;
+
+const EXE: &str = env!("CARGO_BIN_EXE_netmarl");
+
+/// A free block of `count` TCP ports on every address in `ips` (checked by binding).
+fn free_ports(ips: &[[u8; 4]], count: u16) -> u16 {
+    static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+    let offset = (std::process::id() * 211) % 30_000;
+    loop {
+        let k = NEXT.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        assert!(k < 500, "no free port block");
+        let base = (20_000 + (offset + k * 97) % 40_000) as u16;
+        let all_free = (0..count).all(|p| {
+            ips.iter()
+                .all(|ip| std::net::TcpListener::bind(SocketAddr::from((*ip, base + p))).is_ok())
+        });
+        if all_free {
+            return base;
+        }
+    }
+}
+
+fn http_get(addr: SocketAddr, path: &str) -> Option<String> {
+    let mut s = TcpStream::connect_timeout(&addr, Duration::from_millis(500)).ok()?;
+    s.set_read_timeout(Some(Duration::from_secs(2))).ok()?;
+    write!(s, "GET {path} HTTP/1.0\r\nHost: x\r\n\r\n").ok()?;
+    let mut buf = String::new();
+    s.read_to_string(&mut buf).ok()?;
+    let (head, body) = buf.split_once("\r\n\r\n")?;
+    let status = head.split_whitespace().nth(1)?;
+    (status == "200").then(|| body.to_owned())
+}
+
+fn state(addr: SocketAddr) -> Option<Value> {
+    serde_json::from_str(&http_get(addr, "/state")?).ok()
+}
+
+fn wait_for<T>(what: &str, timeout: Duration, mut f: impl FnMut() -> Option<T>) -> T {
+    let started = Instant::now();
+    loop {
+        if let Some(v) = f() {
+            return v;
+        }
+        assert!(
+            started.elapsed() < timeout,
+            "timed out after {timeout:?} waiting for {what}"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// One role process that can be killed and started again with the same arguments.
+struct Proc {
+    args: Vec<String>,
+    child: Option<Child>,
+    log: PathBuf,
+    out: PathBuf,
+}
+
+impl Proc {
+    fn start(args: Vec<String>, log: PathBuf) -> Self {
+        let out = log.with_extension("out");
+        let mut p = Self {
+            args,
+            child: None,
+            log,
+            out,
+        };
+        p.spawn();
+        p
+    }
+    fn spawn(&mut self) {
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&self.log)
+            .unwrap();
+        let out = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&self.out)
+            .unwrap();
+        let child = Command::new(EXE)
+            .args(&self.args)
+            .env("RUST_LOG", "info,zenoh=warn")
+            .stdout(out)
+            .stderr(log)
+            .spawn()
+            .unwrap();
+        self.child = Some(child);
+    }
+    fn kill9(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            c.kill().unwrap();
+            c.wait().unwrap();
+        }
+    }
+    fn terminate(&mut self) -> Option<std::process::ExitStatus> {
+        let mut c = self.child.take()?;
+        Command::new("kill")
+            .args(["-TERM", &c.id().to_string()])
+            .status()
+            .unwrap();
+        let started = Instant::now();
+        loop {
+            if let Some(s) = c.try_wait().unwrap() {
+                return Some(s);
+            }
+            if started.elapsed() > Duration::from_secs(20) {
+                c.kill().ok();
+                return c.wait().ok();
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+    /// Waits for the process to exit and returns the last JSON line it printed.
+    fn finish(&mut self, timeout: Duration) -> Value {
+        let mut c = self.child.take().expect("running");
+        let started = Instant::now();
+        let status = loop {
+            if let Some(s) = c.try_wait().unwrap() {
+                break s;
+            }
+            assert!(
+                started.elapsed() < timeout,
+                "{:?} did not finish within {timeout:?}",
+                self.args.first()
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        assert!(
+            status.success(),
+            "{:?} exited with {status}",
+            self.args.first()
+        );
+        let text = std::fs::read_to_string(&self.out).unwrap();
+        serde_json::from_str(text.lines().last().expect("a final line")).unwrap()
+    }
+    fn alive(&mut self) -> bool {
+        self.child
+            .as_mut()
+            .is_some_and(|c| c.try_wait().unwrap().is_none())
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            c.kill().ok();
+            c.wait().ok();
+        }
+    }
+}
+
+struct Cluster {
+    _dir: tempfile::TempDir,
+    dir: PathBuf,
+    plant: Proc,
+    agents: Vec<Proc>,
+    plant_http: SocketAddr,
+    agent_http: Vec<SocketAddr>,
+}
+
+struct ClusterSpec {
+    n: usize,
+    critic: CriticPreset,
+    topology: TopologySpec,
+    weights: WeightRule,
+    rounds: Option<u64>,
+    gossip_deadline_ms: u64,
+    action_deadline_ms: u64,
+    checkpoint_every: u64,
+    /// Each agent on its own loopback address 127.0.0.(10+i) (for OS-level cuts).
+    distinct_addresses: bool,
+}
+
+impl Default for ClusterSpec {
+    fn default() -> Self {
+        Self {
+            n: 4,
+            critic: CriticPreset::Compat,
+            topology: TopologySpec::Random,
+            weights: WeightRule::Uniform,
+            rounds: None,
+            gossip_deadline_ms: 10_000,
+            action_deadline_ms: 20_000,
+            checkpoint_every: 100,
+            distinct_addresses: false,
+        }
+    }
+}
+
+impl ClusterSpec {
+    fn config(&self) -> RunConfig {
+        RunConfig {
+            n: self.n,
+            critic: self.critic,
+            topology: self.topology.clone(),
+            weights: self.weights,
+            ..RunConfig::default()
+        }
+    }
+
+    fn start(&self) -> Cluster {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().to_owned();
+        let n = self.n;
+        let ip = |i: usize| {
+            if self.distinct_addresses {
+                [127, 0, 0, 10 + i as u8]
+            } else {
+                [127, 0, 0, 1]
+            }
+        };
+        let mut ips: Vec<[u8; 4]> = (0..n).map(ip).collect();
+        ips.push([127, 0, 0, 1]);
+        ips.dedup();
+        let base = free_ports(&ips, 2 * n as u16 + 2);
+        let plant_port = base;
+        let agent_port = |i: usize| base + 1 + i as u16;
+        let plant_http = SocketAddr::from(([127, 0, 0, 1], base + n as u16 + 1));
+        let agent_http: Vec<SocketAddr> = (0..n)
+            .map(|i| SocketAddr::from(([127, 0, 0, 1], base + n as u16 + 2 + i as u16)))
+            .collect();
+        let ep = |addr: [u8; 4], port: u16| {
+            format!("tcp/{}.{}.{}.{}:{port}", addr[0], addr[1], addr[2], addr[3])
+        };
+        let s = |x: &str| x.to_owned();
+        let mut plant_args = vec![
+            s("plant"),
+            s("--run"),
+            s("t"),
+            s("--n"),
+            n.to_string(),
+            s("--critic"),
+            self.critic.to_string(),
+        ];
+        plant_args.extend([
+            s("--topology"),
+            self.topology.to_string(),
+            s("--weights"),
+            self.weights.to_string(),
+        ]);
+        plant_args.extend([
+            s("--gossip-deadline-ms"),
+            self.gossip_deadline_ms.to_string(),
+            s("--action-deadline-ms"),
+            self.action_deadline_ms.to_string(),
+        ]);
+        plant_args.extend([
+            s("--checkpoint-every"),
+            self.checkpoint_every.to_string(),
+            s("--start-timeout-ms"),
+            s("60000"),
+        ]);
+        plant_args.extend([
+            s("--listen"),
+            ep([127, 0, 0, 1], plant_port),
+            s("--http"),
+            plant_http.to_string(),
+        ]);
+        plant_args.extend([s("--data-dir"), dir.join("plant").display().to_string()]);
+        if let Some(r) = self.rounds {
+            plant_args.extend([s("--rounds"), r.to_string()]);
+        }
+        let mut agents = Vec::new();
+        for i in 0..n {
+            // Dial with our own address as source, so OS rules can tell agents apart.
+            let bind = if self.distinct_addresses {
+                format!(
+                    "#bind={}.{}.{}.{}:0",
+                    ip(i)[0],
+                    ip(i)[1],
+                    ip(i)[2],
+                    ip(i)[3]
+                )
+            } else {
+                String::new()
+            };
+            let mut a = vec![
+                s("agent"),
+                s("--id"),
+                i.to_string(),
+                s("--run"),
+                s("t"),
+                s("--listen"),
+                ep(ip(i), agent_port(i)),
+            ];
+            a.extend([
+                s("--http"),
+                agent_http[i].to_string(),
+                s("--data-dir"),
+                dir.join(format!("agent{i}")).display().to_string(),
+            ]);
+            a.extend([
+                s("--connect"),
+                format!("{}{bind}", ep([127, 0, 0, 1], plant_port)),
+            ]);
+            for j in i + 1..n {
+                a.extend([
+                    s("--connect"),
+                    format!("{}{bind}", ep(ip(j), agent_port(j))),
+                ]);
+            }
+            agents.push(Proc::start(a, dir.join(format!("agent{i}.log"))));
+        }
+        let plant = Proc::start(plant_args, dir.join("plant.log"));
+        Cluster {
+            _dir: tmp,
+            dir,
+            plant,
+            agents,
+            plant_http,
+            agent_http,
+        }
+    }
+}
+
+impl Cluster {
+    fn plant_state(&self) -> Option<Value> {
+        state(self.plant_http)
+    }
+    fn agent_state(&self, i: usize) -> Option<Value> {
+        state(self.agent_http[i])
+    }
+    fn plant_round(&self) -> u64 {
+        self.plant_state()
+            .and_then(|v| v["round"].as_u64())
+            .unwrap_or(0)
+    }
+    fn wait_round(&self, round: u64, timeout: Duration) {
+        wait_for(&format!("plant round {round}"), timeout, || {
+            (self.plant_round() >= round).then_some(())
+        });
+    }
+    fn logs(&self) -> String {
+        let mut out = String::new();
+        for entry in std::fs::read_dir(&self.dir).unwrap().flatten() {
+            if entry.path().extension().is_some_and(|e| e == "log") {
+                let text = std::fs::read_to_string(entry.path()).unwrap_or_default();
+                let tail: Vec<&str> = text.lines().rev().take(15).collect();
+                out.push_str(&format!(
+                    "--- {}\n{}\n",
+                    entry.path().display(),
+                    tail.into_iter().rev().collect::<Vec<_>>().join("\n")
+                ));
+            }
+        }
+        out
+    }
+}
+
+fn bits(v: &Value) -> Vec<u64> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap().to_bits())
+        .collect()
+}
+
+fn vec_bits(xs: impl IntoIterator<Item = f64>) -> Vec<u64> {
+    xs.into_iter().map(f64::to_bits).collect()
+}
+
+fn assert_equals_simulator(c: &Cluster, cfg: &RunConfig, rounds: u64) {
+    let mut sim = NetworkedSim::new(Model::new(cfg.clone()).unwrap());
+    for _ in 0..rounds {
+        sim.step().unwrap();
+    }
+    for (i, agent) in sim.agents().iter().enumerate() {
+        let st = wait_for(
+            &format!("agent {i} at step {}", rounds - 1),
+            Duration::from_secs(60),
+            || {
+                c.agent_state(i).filter(|s| {
+                    s["steps"].as_u64() == Some(rounds - 1) && s["round"].as_u64() == Some(rounds)
+                })
+            },
+        );
+        assert_eq!(
+            bits(&st["theta"]),
+            vec_bits(agent.theta().iter().copied()),
+            "agent {i} theta differs from the simulator"
+        );
+        assert_eq!(
+            bits(&st["w"]),
+            vec_bits(agent.w().iter().copied()),
+            "agent {i} w differs from the simulator"
+        );
+        assert_eq!(
+            st["mu"].as_f64().unwrap().to_bits(),
+            agent.mu().to_bits(),
+            "agent {i} mu differs from the simulator"
+        );
+    }
+}
+
+#[test]
+fn a_fault_free_networked_run_is_bit_identical_to_the_simulator() {
+    for critic in [CriticPreset::Compat, CriticPreset::Paper] {
+        let spec = ClusterSpec {
+            n: 8,
+            critic,
+            rounds: Some(2000),
+            ..ClusterSpec::default()
+        };
+        let mut c = spec.start();
+        let started = Instant::now();
+        let done = c.plant.finish(Duration::from_secs(600));
+        assert_eq!(done["finished"], true, "{done}");
+        assert_eq!(
+            done["missing_actions"], 0,
+            "a fault-free run misses no action"
+        );
+        assert_equals_simulator(&c, &spec.config(), 2000);
+        eprintln!(
+            "{critic}: 8 agents x 2000 rounds in separate processes equal the simulator bit for bit ({:.1} s)",
+            started.elapsed().as_secs_f64()
+        );
+    }
+}
+
+/// Publishes every kind of bad gossip at every agent until `stop`, from a peer that is
+/// not part of the run. Returns how many bad messages it sent.
+fn bad_peer(
+    agent_endpoints: Vec<String>,
+    n: usize,
+    k: usize,
+    round_of: impl Fn() -> u64 + Send + 'static,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> std::thread::JoinHandle<u64> {
+    std::thread::spawn(move || {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(async move {
+            let opts = protocol::NetOptions {
+                connect: agent_endpoints,
+                ..protocol::NetOptions::default()
+            };
+            let session = protocol::zenoh::open(protocol::zenoh_config(&opts).unwrap())
+                .await
+                .unwrap();
+            let keys = protocol::Keys::new("t").unwrap();
+            let mut sent = 0u64;
+            while !stop.load(std::sync::atomic::Ordering::SeqCst) {
+                let now = round_of();
+                for to in 0..n {
+                    let from = (to + 1) % n;
+                    let good = |w: Vec<f64>| {
+                        serde_json::to_vec(&protocol::GossipMsg {
+                            v: 1,
+                            round: now,
+                            from,
+                            degree: 1,
+                            w,
+                        })
+                        .unwrap()
+                    };
+                    let nan = format!(
+                        r#"{{"v":1,"round":{now},"from":{from},"degree":1,"w":[NaN{}]}}"#,
+                        ",0".repeat(k - 1)
+                    )
+                    .into_bytes();
+                    let inf = format!(
+                        r#"{{"v":1,"round":{now},"from":{from},"degree":1,"w":[1e999{}]}}"#,
+                        ",0".repeat(k - 1)
+                    )
+                    .into_bytes();
+                    let other_id = serde_json::to_vec(&protocol::GossipMsg {
+                        v: 1,
+                        round: now,
+                        from: (from + 1) % n,
+                        degree: 1,
+                        w: vec![9.0; k],
+                    })
+                    .unwrap();
+                    let stale = serde_json::to_vec(&protocol::GossipMsg {
+                        v: 1,
+                        round: 0,
+                        from,
+                        degree: 1,
+                        w: vec![9.0; k],
+                    })
+                    .unwrap();
+                    let future = serde_json::to_vec(&protocol::GossipMsg {
+                        v: 1,
+                        round: now + 100,
+                        from,
+                        degree: 1,
+                        w: vec![9.0; k],
+                    })
+                    .unwrap();
+                    let huge = vec![b' '; 1_000_000];
+                    for payload in [
+                        nan,
+                        inf,
+                        good(vec![9.0; k + 1]),
+                        other_id,
+                        stale,
+                        future,
+                        huge,
+                    ] {
+                        session.put(keys.gossip(from, to), payload).await.unwrap();
+                        sent += 1;
+                    }
+                }
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+            session.close().await.unwrap();
+            sent
+        })
+    })
+}
+
+#[test]
+fn bad_gossip_is_rejected_by_reason_and_never_mixed() {
+    let rounds = 600;
+    let spec = ClusterSpec {
+        n: 4,
+        topology: TopologySpec::Full,
+        rounds: Some(rounds),
+        ..ClusterSpec::default()
+    };
+    let mut c = spec.start();
+    let endpoints: Vec<String> = c
+        .agents
+        .iter()
+        .map(|a| a.args[a.args.iter().position(|x| x == "--listen").unwrap() + 1].clone())
+        .collect();
+    let k = marl_core::critic::dim(spec.critic, spec.n);
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let http0 = c.agent_http[0];
+    let peer = bad_peer(
+        endpoints,
+        spec.n,
+        k,
+        move || state(http0).and_then(|s| s["round"].as_u64()).unwrap_or(0),
+        stop.clone(),
+    );
+    let done = c.plant.finish(Duration::from_secs(300));
+    assert_eq!(done["finished"], true, "{done}");
+    stop.store(true, std::sync::atomic::Ordering::SeqCst);
+    let sent = peer.join().unwrap();
+    assert_equals_simulator(&c, &spec.config(), rounds);
+    for i in 0..spec.n {
+        let st = c.agent_state(i).unwrap();
+        let rejected = &st["counters"]["rejected"];
+        for reason in [
+            "non_finite",
+            "dimension",
+            "sender",
+            "stale",
+            "future",
+            "too_large",
+        ] {
+            assert!(
+                rejected[reason].as_u64().unwrap_or(0) > 0,
+                "agent {i}: no `{reason}` rejection counted: {rejected}"
+            );
+        }
+        let metrics = http_get(c.agent_http[i], "/metrics").unwrap();
+        assert!(
+            metrics.contains("netmarl_agent_rejected_messages_total{")
+                && metrics.contains("reason=\"non_finite\""),
+            "{metrics}"
+        );
+        eprintln!("agent {i}: rejected {rejected}");
+    }
+    eprintln!(
+        "bad peer sent {sent} messages; the 4 honest agents equal the simulator after {rounds} rounds"
+    );
+}
+
+#[test]
+fn kill_minus_9_of_an_agent_and_of_the_plant_resume_from_checkpoints() {
+    let every = 20;
+    let spec = ClusterSpec {
+        n: 4,
+        gossip_deadline_ms: 300,
+        action_deadline_ms: 800,
+        checkpoint_every: every,
+        ..ClusterSpec::default()
+    };
+    let mut c = spec.start();
+    c.wait_round(150, Duration::from_secs(120));
+    // Agent 2: read its learning steps, kill -9 at once, start it again.
+    let before = c.agent_state(2).unwrap()["steps"].as_u64().unwrap();
+    c.agents[2].kill9();
+    let killed_at_round = c.plant_round();
+    c.agents[2].spawn();
+    let st = wait_for("agent 2 back", Duration::from_secs(60), || c.agent_state(2));
+    let (ck_round, restored) = (
+        st["restored"][0].as_u64().unwrap(),
+        st["restored"][1].as_u64().unwrap(),
+    );
+    let lost = before.saturating_sub(restored);
+    assert!(
+        restored + every >= before,
+        "restored {restored} steps, had at least {before}: more than one checkpoint interval lost"
+    );
+    let rejoined = wait_for("agent 2 learning again", Duration::from_secs(60), || {
+        c.agent_state(2)
+            .filter(|s| s["steps"].as_u64().unwrap() > restored + 20)
+            .map(|s| s["round"].as_u64().unwrap())
+    });
+    eprintln!(
+        "agent 2: had >= {before} steps, restored {restored} (checkpoint of round {ck_round}), lost <= {lost}; killed at plant round {killed_at_round}, learning again at round {rejoined}"
+    );
+    // The plant: kill -9, start again; the run goes on from its checkpoint.
+    let plant_round = c.plant_round();
+    c.plant.kill9();
+    c.plant.spawn();
+    let pst = wait_for("plant back", Duration::from_secs(60), || c.plant_state());
+    let restored_round = pst["restored_round"].as_u64().unwrap();
+    assert!(
+        restored_round + every >= plant_round && restored_round <= plant_round + 1,
+        "plant restored round {restored_round}, was at {plant_round}"
+    );
+    c.wait_round(restored_round + 100, Duration::from_secs(120));
+    let steps_after: Vec<u64> = (0..4)
+        .map(|i| c.agent_state(i).unwrap()["steps"].as_u64().unwrap())
+        .collect();
+    assert!(
+        steps_after.iter().all(|&s| s > restored),
+        "agents keep learning after the plant restart: {steps_after:?}"
+    );
+    let pst = c.plant_state().unwrap();
+    assert_eq!(
+        pst["rounds_over_deadline"], 0,
+        "the plant never waits past its deadline: {pst}"
+    );
+    for (i, a) in c.agents.iter_mut().enumerate() {
+        assert!(a.alive(), "agent {i} exited");
+    }
+    eprintln!(
+        "plant: killed at round {plant_round}, restored round {restored_round}, max action wait {} ms",
+        pst["max_wait_ms"]
+    );
+    for a in &mut c.agents {
+        assert!(
+            a.terminate().unwrap().success(),
+            "SIGTERM stops an agent cleanly"
+        );
+    }
+}
+
+fn iptables(args: &[&str]) -> bool {
+    Command::new("iptables")
+        .arg("-w")
+        .args(args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
+/// Drops loopback traffic between two addresses in a chain of our own; healed on drop.
+struct Cut {
+    chain: String,
+}
+
+impl Cut {
+    fn new(a: &str, b: &str) -> Self {
+        let chain = format!("NETMARL_T{}", std::process::id() % 100_000);
+        assert!(iptables(&["-N", &chain]), "cannot create chain {chain}");
+        assert!(iptables(&["-I", "INPUT", "-j", &chain]));
+        assert!(iptables(&["-A", &chain, "-s", a, "-d", b, "-j", "DROP"]));
+        assert!(iptables(&["-A", &chain, "-s", b, "-d", a, "-j", "DROP"]));
+        Self { chain }
+    }
+}
+
+impl Drop for Cut {
+    fn drop(&mut self) {
+        iptables(&["-D", "INPUT", "-j", &self.chain]);
+        iptables(&["-F", &self.chain]);
+        iptables(&["-X", &self.chain]);
+    }
+}
+
+fn disagreement(c: &Cluster) -> f64 {
+    let ws: Vec<Vec<f64>> = (0..c.agents.len())
+        .map(|i| {
+            c.agent_state(i).unwrap()["w"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap())
+                .collect()
+        })
+        .collect();
+    let n = ws.len() as f64;
+    let k = ws[0].len();
+    let mean: Vec<f64> = (0..k)
+        .map(|d| ws.iter().map(|w| w[d]).sum::<f64>() / n)
+        .collect();
+    (ws.iter()
+        .map(|w| {
+            w.iter()
+                .zip(&mean)
+                .map(|(x, m)| (x - m).powi(2))
+                .sum::<f64>()
+        })
+        .sum::<f64>()
+        / n)
+        .sqrt()
+}
+
+fn mean_disagreement(c: &Cluster, samples: usize) -> f64 {
+    (0..samples)
+        .map(|_| {
+            std::thread::sleep(Duration::from_millis(100));
+            disagreement(c)
+        })
+        .sum::<f64>()
+        / samples as f64
+}
+
+fn sees(c: &Cluster, i: usize, j: usize) -> bool {
+    c.agent_state(i).is_some_and(|s| {
+        s["peers_alive"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|x| x.as_u64() == Some(j as u64))
+    })
+}
+
+fn mixed(c: &Cluster, i: usize, j: usize) -> (u64, u64) {
+    let s = c.agent_state(i).unwrap();
+    (
+        s["mixed_from"][j.to_string()].as_u64().unwrap_or(0),
+        s["counters"]["rounds"].as_u64().unwrap(),
+    )
+}
+
+#[test]
+fn an_os_level_link_cut_is_detected_the_rest_keeps_exchanging_and_the_heal_restores_consensus() {
+    if std::env::var_os("NETMARL_SKIP_IPTABLES").is_some() {
+        eprintln!("skipped: NETMARL_SKIP_IPTABLES is set");
+        return;
+    }
+    assert!(
+        iptables(&["-L", "INPUT", "-n"]),
+        "this test needs root and iptables (set NETMARL_SKIP_IPTABLES=1 to skip it)"
+    );
+    let spec = ClusterSpec {
+        n: 3,
+        topology: TopologySpec::Full,
+        gossip_deadline_ms: 300,
+        action_deadline_ms: 800,
+        distinct_addresses: true,
+        ..ClusterSpec::default()
+    };
+    let c = spec.start();
+    c.wait_round(500, Duration::from_secs(120));
+    let before = mean_disagreement(&c, 20);
+    assert!(sees(&c, 0, 1) && sees(&c, 1, 0));
+    let (m20, r2) = (mixed(&c, 2, 0).0, mixed(&c, 2, 1).0);
+    let (a2, ra) = mixed(&c, 0, 2);
+    let (b2, rb) = mixed(&c, 1, 2);
+    let r_c = mixed(&c, 2, 0).1;
+    let round_at_cut = c.plant_round();
+    let cut = Cut::new("127.0.0.10", "127.0.0.11");
+    let t0 = Instant::now();
+    wait_for(
+        "agents 0 and 1 to report the edge gone",
+        Duration::from_secs(10),
+        || (!sees(&c, 0, 1) && !sees(&c, 1, 0)).then_some(()),
+    );
+    let detection = t0.elapsed();
+    std::thread::sleep(Duration::from_secs(4));
+    let during = mean_disagreement(&c, 20);
+    let round_before_heal = c.plant_round();
+    // Third-party pairs kept exchanging every round they completed.
+    let (m20b, rcb) = mixed(&c, 2, 0);
+    let m21b = mixed(&c, 2, 1).0;
+    let (a2b, rab) = mixed(&c, 0, 2);
+    let (b2b, rbb) = mixed(&c, 1, 2);
+    let lag = 2; // the counters are read one agent at a time, a round apart at most
+    assert!(
+        m20b - m20 + lag >= rcb - r_c && m21b - r2 + lag >= rcb - r_c,
+        "agent 2 lost gossip from 0 or 1 during the cut"
+    );
+    assert!(
+        a2b - a2 + lag >= rab - ra && b2b - b2 + lag >= rbb - rb,
+        "agents 0/1 lost gossip from 2 during the cut"
+    );
+    assert!(
+        round_before_heal > round_at_cut + 10,
+        "the run kept advancing: {round_at_cut} -> {round_before_heal}"
+    );
+    drop(cut);
+    let t1 = Instant::now();
+    wait_for("the edge to come back", Duration::from_secs(20), || {
+        (sees(&c, 0, 1) && sees(&c, 1, 0)).then_some(())
+    });
+    let back = t1.elapsed();
+    let m01 = mixed(&c, 0, 1).0;
+    wait_for("0 to mix 1's gossip again", Duration::from_secs(20), || {
+        (mixed(&c, 0, 1).0 > m01 + 20).then_some(())
+    });
+    let recovered = wait_for(
+        "disagreement back to its pre-fault level",
+        Duration::from_secs(60),
+        || {
+            let d = mean_disagreement(&c, 10);
+            (d < 1.5 * before).then_some(d)
+        },
+    );
+    eprintln!(
+        "cut 0-1 at round {round_at_cut}: detected by both in {:.2} s, disagreement {before:.3e} -> {during:.3e} during, {recovered:.3e} after heal; edge back {:.2} s after heal; run advanced {} rounds during the cut",
+        detection.as_secs_f64(),
+        back.as_secs_f64(),
+        round_before_heal - round_at_cut
+    );
+}
