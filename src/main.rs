@@ -5,6 +5,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod bench;
 mod replicate;
 mod roles;
 
@@ -24,6 +25,8 @@ enum Command {
     Plant(roles::PlantArgs),
     /// Run one agent daemon.
     Agent(roles::AgentArgs),
+    /// Benchmark the networked runtime: rounds/s and per-phase latency vs the zenoh floor.
+    BenchNet(bench::BenchNetArgs),
     /// Reproduce the paper's Section V experiment (networked vs centralized, EPG vs SPG).
     Replicate(replicate::ReplicateArgs),
 }
@@ -40,6 +43,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Replicate(args) => replicate::run(args),
         Command::Up(args) => roles::up(args),
+        Command::BenchNet(args) => bench::run(args),
         Command::Plant(args) => roles::plant(args),
         Command::Agent(args) => roles::agent(args),
     };

@@ -93,7 +93,8 @@ pub struct SpecArgs {
 }
 
 impl SpecArgs {
-    fn spec(&self) -> Result<RunSpec> {
+    /// The run spec these flags describe.
+    pub fn spec(&self) -> Result<RunSpec> {
         let config = RunConfig {
             seed: self.seed,
             n: self.n,
@@ -231,9 +232,11 @@ pub fn agent(args: AgentArgs) -> Result<ExitCode> {
         http: args.http,
         spec_timeout: Duration::from_secs(args.spec_timeout_s),
     };
-    runtime()?
+    let view = runtime()?
         .block_on(agent_daemon::run(opts, shutdown_signal()))
         .context("agent failed")?;
+    // The final state, one JSON line on stdout, for scripts and benchmarks.
+    println!("{}", serde_json::to_string(&view)?);
     Ok(ExitCode::SUCCESS)
 }
 
@@ -262,15 +265,17 @@ pub struct UpArgs {
     fresh: bool,
 }
 
-struct Layout {
-    plant_listen: String,
-    agent_listen: Vec<String>,
-    agent_connect: Vec<Vec<String>>,
-    plant_http: SocketAddr,
-    agent_http: Vec<SocketAddr>,
+/// Endpoints and ports of a loopback deployment.
+pub struct Layout {
+    pub(crate) plant_listen: String,
+    pub(crate) agent_listen: Vec<String>,
+    pub(crate) agent_connect: Vec<Vec<String>>,
+    pub(crate) plant_http: SocketAddr,
+    pub(crate) agent_http: Vec<SocketAddr>,
 }
 
-fn layout(n: usize, base: u16, http: u16) -> Result<Layout> {
+/// The loopback layout for `n` agents: zenoh ports from `base`, HTTP ports from `http`.
+pub fn layout(n: usize, base: u16, http: u16) -> Result<Layout> {
     if base as usize + n + 1 > u16::MAX as usize || http as usize + n + 1 > u16::MAX as usize {
         bail!("ports run past 65535 for {n} agents: lower --base-port / --http-port");
     }
@@ -368,57 +373,108 @@ pub fn up(args: UpArgs) -> Result<ExitCode> {
     }
 }
 
+/// Runs the plant and every agent in this process (one zenoh session each) until the
+/// plant finishes its rounds or `stop` resolves; returns the final views.
+pub async fn run_embedded(
+    spec: RunSpec,
+    l: &Layout,
+    data_dir: &Path,
+    rounds: Option<u64>,
+    http: bool,
+    stop: impl std::future::Future<Output = ()>,
+) -> (
+    Result<env_sim::PlantView>,
+    Vec<Result<agent_daemon::AgentView>>,
+) {
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
+        let _ = rx.wait_for(|s| *s).await;
+    };
+    let mut agents = Vec::new();
+    for i in 0..spec.config.n {
+        let opts = agent_daemon::AgentOptions {
+            id: i,
+            run: spec.run.clone(),
+            net: NetOptions {
+                listen: vec![l.agent_listen[i].clone()],
+                connect: l.agent_connect[i].clone(),
+                ..NetOptions::default()
+            },
+            data_dir: data_dir.to_owned(),
+            http: http.then_some(l.agent_http[i]),
+            spec_timeout: Duration::from_secs(60),
+        };
+        agents.push(tokio::spawn(agent_daemon::run(
+            opts,
+            stopped(stop_rx.clone()),
+        )));
+    }
+    let plant_opts = env_sim::PlantOptions {
+        spec,
+        net: NetOptions {
+            listen: vec![l.plant_listen.clone()],
+            ..NetOptions::default()
+        },
+        data_dir: data_dir.to_owned(),
+        http: http.then_some(l.plant_http),
+        rounds,
+    };
+    let plant = tokio::spawn(env_sim::run(plant_opts, stopped(stop_rx.clone())));
+    tokio::pin!(plant);
+    tokio::pin!(stop);
+    let plant_result = tokio::select! {
+        r = &mut plant => r,
+        () = &mut stop => {
+            eprintln!("stopping: checkpointing every agent and the plant");
+            let _ = stop_tx.send(true);
+            plant.await
+        }
+    };
+    let _ = stop_tx.send(true);
+    let plant_view = match plant_result {
+        Ok(r) => r.context("plant"),
+        Err(e) => Err(anyhow::anyhow!("plant task: {e}")),
+    };
+    let mut views = Vec::new();
+    for (i, a) in agents.into_iter().enumerate() {
+        views.push(match a.await {
+            Ok(r) => r.with_context(|| format!("agent {i}")),
+            Err(e) => Err(anyhow::anyhow!("agent {i} task: {e}")),
+        });
+    }
+    (plant_view, views)
+}
+
 fn up_embedded(args: &UpArgs, spec: RunSpec, l: &Layout) -> Result<ExitCode> {
-    let rt = runtime()?;
-    rt.block_on(async {
-        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-        let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
-            let _ = rx.wait_for(|s| *s).await;
-        };
-        let mut agents = Vec::new();
-        for i in 0..spec.config.n {
-            let opts = agent_daemon::AgentOptions {
-                id: i,
-                run: spec.run.clone(),
-                net: NetOptions { listen: vec![l.agent_listen[i].clone()], connect: l.agent_connect[i].clone(), ..NetOptions::default() },
-                data_dir: args.data_dir.clone(),
-                http: Some(l.agent_http[i]),
-                spec_timeout: Duration::from_secs(60),
-            };
-            agents.push(tokio::spawn(agent_daemon::run(opts, stopped(stop_rx.clone()))));
+    let (plant, agents) = runtime()?.block_on(run_embedded(
+        spec,
+        l,
+        &args.data_dir,
+        args.rounds,
+        true,
+        shutdown_signal(),
+    ));
+    let mut failed = false;
+    match plant {
+        Ok(view) => println!(
+            "plant: {} rounds run (round {}), averaged reward over the last 100 rounds {:.4}, missing actions {}",
+            view.rounds_run, view.round, view.mean_reward_window, view.missing_actions
+        ),
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            failed = true;
         }
-        let plant_opts = env_sim::PlantOptions {
-            spec,
-            net: NetOptions { listen: vec![l.plant_listen.clone()], ..NetOptions::default() },
-            data_dir: args.data_dir.clone(),
-            http: Some(l.plant_http),
-            rounds: args.rounds,
-        };
-        let plant = tokio::spawn(env_sim::run(plant_opts, stopped(stop_rx.clone())));
-        tokio::pin!(plant);
-        let plant_result = tokio::select! {
-            r = &mut plant => r,
-            () = shutdown_signal() => {
-                eprintln!("stopping: checkpointing every agent and the plant");
-                let _ = stop_tx.send(true);
-                plant.await
-            }
-        };
-        let _ = stop_tx.send(true);
-        let mut failed = false;
-        match plant_result {
-            Ok(Ok(view)) => println!("plant: {} rounds run (round {}), averaged reward over the last 100 rounds {:.4}, missing actions {}", view.rounds_run, view.round, view.mean_reward_window, view.missing_actions),
-            Ok(Err(e)) => { eprintln!("error: plant: {e:#}"); failed = true; }
-            Err(e) => { eprintln!("error: plant task: {e}"); failed = true; }
+    }
+    for a in agents {
+        if let Err(e) = a {
+            eprintln!("error: {e:#}");
+            failed = true;
         }
-        for (i, a) in agents.into_iter().enumerate() {
-            match a.await {
-                Ok(Ok(())) => {}
-                Ok(Err(e)) => { eprintln!("error: agent {i}: {e:#}"); failed = true; }
-                Err(e) => { eprintln!("error: agent {i} task: {e}"); failed = true; }
-            }
-        }
-        Ok(if failed { ExitCode::FAILURE } else { ExitCode::SUCCESS })
+    }
+    Ok(if failed {
+        ExitCode::FAILURE
+    } else {
+        ExitCode::SUCCESS
     })
 }
 
@@ -493,23 +549,43 @@ fn up_processes(args: &UpArgs, spec: &RunSpec, l: &Layout) -> Result<ExitCode> {
         for e in &l.agent_connect[i] {
             c.args(["--connect", e]);
         }
-        c.arg("--data-dir").arg(&args.data_dir);
+        c.arg("--data-dir")
+            .arg(&args.data_dir)
+            .stdout(std::process::Stdio::null());
         children.push(
             c.spawn()
                 .with_context(|| format!("cannot start agent {i}"))?,
         );
     }
-    let mut plant = plant_cmd.spawn().context("cannot start the plant")?;
+    let plant = plant_cmd
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .context("cannot start the plant")?;
+    let plant_pid = plant.id().to_string();
     let rt = runtime()?;
-    let interrupted = rt.block_on(async {
-        let wait_plant = tokio::task::spawn_blocking(move || plant.wait());
+    let plant_out = rt.block_on(async {
+        let mut wait_plant = tokio::task::spawn_blocking(move || plant.wait_with_output());
         tokio::select! {
-            r = wait_plant => { let _ = r; false }
-            () = shutdown_signal() => true,
+            r = &mut wait_plant => r,
+            () = shutdown_signal() => {
+                eprintln!("stopping: SIGTERM to every process");
+                let _ = std::process::Command::new("kill").args(["-TERM", &plant_pid]).status();
+                wait_plant.await
+            }
         }
     });
-    if interrupted {
-        eprintln!("stopping: SIGTERM to every process");
+    let summary = plant_out.ok().and_then(|o| o.ok()).and_then(|o| {
+        String::from_utf8_lossy(&o.stdout)
+            .lines()
+            .last()
+            .and_then(|l| serde_json::from_str::<env_sim::PlantView>(l).ok())
+    });
+    match summary {
+        Some(view) => println!(
+            "plant: {} rounds run (round {}), averaged reward over the last 100 rounds {:.4}, missing actions {}",
+            view.rounds_run, view.round, view.mean_reward_window, view.missing_actions
+        ),
+        None => eprintln!("error: the plant ended without a final state (see its log above)"),
     }
     // SIGTERM: each daemon checkpoints and closes its session.
     let mut all = children;

@@ -6,7 +6,7 @@
 
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -343,9 +343,15 @@ impl Cluster {
             .unwrap_or(0)
     }
     fn wait_round(&self, round: u64, timeout: Duration) {
-        wait_for(&format!("plant round {round}"), timeout, || {
-            (self.plant_round() >= round).then_some(())
-        });
+        let started = Instant::now();
+        while self.plant_round() < round {
+            assert!(
+                started.elapsed() < timeout,
+                "timed out waiting for plant round {round}; logs:\n{}",
+                self.logs()
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
     }
     fn logs(&self) -> String {
         let mut out = String::new();
@@ -444,7 +450,8 @@ fn bad_peer(
     stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
 ) -> std::thread::JoinHandle<u64> {
     std::thread::spawn(move || {
-        let rt = tokio::runtime::Builder::new_current_thread()
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
             .enable_all()
             .build()
             .unwrap();
@@ -623,6 +630,19 @@ fn kill_minus_9_of_an_agent_and_of_the_plant_resume_from_checkpoints() {
         "agent 2: had >= {before} steps, restored {restored} (checkpoint of round {ck_round}), lost <= {lost}; killed at plant round {killed_at_round}, learning again at round {rejoined}"
     );
     // The plant: kill -9, start again; the run goes on from its checkpoint.
+    let first = c.plant_state().unwrap();
+    assert_eq!(
+        first["rounds_over_deadline"], 0,
+        "the plant never waited past its deadline, agent kill included: {first}"
+    );
+    let steps_before: Vec<u64> = (0..4)
+        .map(|i| c.agent_state(i).unwrap()["steps"].as_u64().unwrap())
+        .collect();
+    let first = c.plant_state().unwrap();
+    assert_eq!(
+        first["rounds_over_deadline"], 0,
+        "the plant never waited past its deadline, agent kill included: {first}"
+    );
     let plant_round = c.plant_round();
     c.plant.kill9();
     c.plant.spawn();
@@ -637,8 +657,11 @@ fn kill_minus_9_of_an_agent_and_of_the_plant_resume_from_checkpoints() {
         .map(|i| c.agent_state(i).unwrap()["steps"].as_u64().unwrap())
         .collect();
     assert!(
-        steps_after.iter().all(|&s| s > restored),
-        "agents keep learning after the plant restart: {steps_after:?}"
+        steps_after
+            .iter()
+            .zip(&steps_before)
+            .all(|(a, b)| *a >= b + 50),
+        "agents keep learning after the plant restart: {steps_before:?} -> {steps_after:?}"
     );
     let pst = c.plant_state().unwrap();
     assert_eq!(
@@ -649,8 +672,8 @@ fn kill_minus_9_of_an_agent_and_of_the_plant_resume_from_checkpoints() {
         assert!(a.alive(), "agent {i} exited");
     }
     eprintln!(
-        "plant: killed at round {plant_round}, restored round {restored_round}, max action wait {} ms",
-        pst["max_wait_ms"]
+        "plant: killed at round {plant_round}, restored round {restored_round}; max action wait {} ms before (agent kill included), {} ms after; agents' steps {steps_before:?} -> {steps_after:?}",
+        first["max_wait_ms"], pst["max_wait_ms"]
     );
     for a in &mut c.agents {
         assert!(

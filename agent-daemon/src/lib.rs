@@ -24,7 +24,7 @@ use protocol::{
     ActionMsg, GossipMsg, Keys, NetOptions, PROTOCOL_VERSION, PlantMsg, Reject, RejectCounters,
     RunSpec,
 };
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use thiserror::Error;
 use tokio::sync::{Notify, mpsc};
 use tracing::{info, warn};
@@ -87,7 +87,7 @@ fn zerr(e: impl std::fmt::Display) -> DaemonError {
 }
 
 /// What the agent exposes on `/state` and its `state/<i>` queryable.
-#[derive(Clone, Debug, Default, Serialize)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct AgentView {
     /// Agent id.
     pub id: usize,
@@ -126,7 +126,7 @@ pub struct AgentView {
 }
 
 /// Event counters of one agent.
-#[derive(Clone, Debug, Default, Serialize)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct Counters {
     /// Rounds completed (action sent).
     pub rounds: u64,
@@ -142,6 +142,12 @@ pub struct Counters {
     pub gossip_timeouts: u64,
     /// Events dropped because the event queue was full.
     pub events_dropped: u64,
+    /// Sum over learning rounds of the time from observation to action, ms.
+    pub round_ms_sum: f64,
+    /// Sum over learning rounds of the gossip phase (send to mix), ms.
+    pub gossip_ms_sum: f64,
+    /// Learning rounds timed.
+    pub timed_rounds: u64,
 }
 
 /// Shared between the round loop, zenoh callbacks and the HTTP handlers.
@@ -226,11 +232,12 @@ pub async fn fetch_spec(
     }
 }
 
-/// Runs agent `opts.id` until `shutdown` resolves; checkpoints on the way out.
+/// Runs agent `opts.id` until `shutdown` resolves; checkpoints on the way out and
+/// returns its final view.
 pub async fn run(
     opts: AgentOptions,
     shutdown: impl Future<Output = ()>,
-) -> Result<(), DaemonError> {
+) -> Result<AgentView, DaemonError> {
     let keys = Keys::new(&opts.run)?;
     let me = opts.id;
     let session = zenoh::open(protocol::zenoh_config(&opts.net)?)
@@ -467,7 +474,20 @@ pub async fn run(
         h.abort();
     }
     session.close().await.map_err(zerr)?;
-    result
+    result?;
+    let view: AgentView = {
+        let mut v = shared.view.lock().expect("view lock").clone();
+        v.peers_alive = shared
+            .alive
+            .lock()
+            .expect("alive lock")
+            .iter()
+            .copied()
+            .collect();
+        v.counters.events_dropped = shared.events_dropped.load(Ordering::Relaxed);
+        v
+    };
+    Ok(view)
 }
 
 fn log_reject(sh: &Shared, r: Reject, what: &str) {
@@ -600,7 +620,9 @@ impl Driver {
                 .expect("view lock")
                 .counters
                 .gossip_sent += intended.len() as u64;
+            let gossip_started = Instant::now();
             let timed_out = self.wait_for_gossip(round, &intended).await;
+            let gossip_ms = gossip_started.elapsed().as_secs_f64() * 1e3;
             let inbox: Vec<GossipMsg> = {
                 let inbox = self.shared.inbox.lock().expect("inbox lock");
                 intended
@@ -641,11 +663,16 @@ impl Driver {
             v.weights = report.weights;
             v.missing = report.missing;
             v.counters.gossip_timeouts += u64::from(timed_out);
+            v.counters.gossip_ms_sum += gossip_ms;
         }
         self.act(agent, round + 1).await?;
-        self.shared
-            .round_seconds
-            .observe(started.elapsed().as_secs_f64());
+        let took = started.elapsed().as_secs_f64();
+        self.shared.round_seconds.observe(took);
+        {
+            let mut v = self.shared.view.lock().expect("view lock");
+            v.counters.round_ms_sum += took * 1e3;
+            v.counters.timed_rounds += 1;
+        }
         if round % self.spec.checkpoint_every.max(1) == 0 {
             self.checkpoint(agent, round + 1)?;
         }

@@ -91,7 +91,7 @@ struct PlantCheckpoint {
 }
 
 /// What the plant exposes on `/state`.
-#[derive(Clone, Debug, Default, Serialize)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct PlantView {
     /// Run id.
     pub run: String,
@@ -115,6 +115,10 @@ pub struct PlantView {
     pub missing_by_agent: BTreeMap<usize, u64>,
     /// Agents whose liveliness the plant sees.
     pub alive: Vec<usize>,
+    /// Sum of the waits for actions, milliseconds (mean = sum / rounds_run).
+    pub wait_ms_sum: f64,
+    /// Wall time since round 0 of this process started, seconds.
+    pub elapsed_s: f64,
     /// Longest wait for actions in a round, milliseconds.
     pub max_wait_ms: f64,
     /// Rounds where the wait went past the deadline (should stay 0).
@@ -293,6 +297,7 @@ pub async fn run(
     let period = Duration::from_millis(timing.period_ms);
     let mut rounds_run = 0u64;
     let mut last_log = Instant::now();
+    let run_started = Instant::now();
     let publish = |key: String, payload: Vec<u8>| {
         session
             .put(key, payload)
@@ -407,6 +412,8 @@ pub async fn run(
             }
             let waited_ms = waited.as_secs_f64() * 1e3;
             v.max_wait_ms = v.max_wait_ms.max(waited_ms);
+            v.wait_ms_sum += waited_ms;
+            v.elapsed_s = run_started.elapsed().as_secs_f64();
             // A small slack covers scheduling; anything beyond it is a bug worth seeing.
             if waited > action_deadline + Duration::from_millis(50) {
                 v.rounds_over_deadline += 1;

@@ -88,6 +88,9 @@ pub fn zenoh_config(opts: &NetOptions) -> Result<zenoh::Config, NetError> {
         "scouting/multicast/enabled",
         if opts.scouting { "true" } else { "false" },
     )?;
+    // Do not hold `open` for scouting: sessions come up at once, neighbours connect
+    // in the background, and readiness is tracked with liveliness tokens instead.
+    set(&mut c, "open/return_conditions/connect_scouted", "false")?;
     if opts.scouting {
         // Only one side of each pair dials (mutual dialing + a cut stalls unrelated peers).
         set(
@@ -101,7 +104,12 @@ pub fn zenoh_config(opts: &NetOptions) -> Result<zenoh::Config, NetError> {
             r#"{peer: {to_router: "always", to_peer: "greater-zid"}}"#,
         )?;
     } else {
-        set(&mut c, "scouting/gossip/enabled", "false")?;
+        // Gossip stays on (zenoh warns without it) but connects to nobody: endpoints are explicit.
+        set(
+            &mut c,
+            "scouting/gossip/autoconnect",
+            "{router: [], peer: []}",
+        )?;
     }
     if !opts.listen.is_empty() {
         set(&mut c, "listen/endpoints", &endpoints(&opts.listen))?;

@@ -1,0 +1,281 @@
+//! `netmarl bench-net`: rounds/s and per-phase latency of the networked runtime, beside a
+//! zenoh publish/subscribe round trip measured in the same run (the hop floor).
+//!
+//! Phases, from the processes' own counters: the plant's wait for a round's actions `W`
+//! (= plant→agents hop + agent round + agents→plant hop), the agent's round from
+//! observation to action `P`, of which the gossip phase `G`. So `W − P` is the two
+//! plant hops, and `T = 1 / (rounds/s)` the whole round.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use protocol::NetOptions;
+use protocol::zenoh::{self, Wait};
+
+use crate::roles::{self, Layout};
+
+/// Arguments of `netmarl bench-net`.
+#[derive(Debug, Args)]
+pub struct BenchNetArgs {
+    /// Agent counts for the embedded runs.
+    #[arg(long, value_delimiter = ',', default_value = "5,20,50")]
+    n: Vec<usize>,
+    /// Agents of the multi-process run (0: skip it).
+    #[arg(long, default_value_t = 8)]
+    processes_n: usize,
+    /// Rounds per run.
+    #[arg(long, default_value_t = 1000)]
+    rounds: u64,
+    /// Round trips of the zenoh floor measurement.
+    #[arg(long, default_value_t = 2000)]
+    pings: usize,
+    /// First zenoh port used.
+    #[arg(long, default_value_t = 27447)]
+    base_port: u16,
+}
+
+struct Row {
+    mode: String,
+    n: usize,
+    rounds: u64,
+    rps: f64,
+    wait_ms: f64,
+    agent_ms: f64,
+    gossip_ms: f64,
+}
+
+fn spec_for(n: usize) -> Result<protocol::RunSpec> {
+    use clap::Parser;
+    #[derive(Parser)]
+    struct P {
+        #[command(flatten)]
+        s: roles::SpecArgs,
+    }
+    let p = P::try_parse_from([
+        "x",
+        "--run",
+        "bench",
+        "--n",
+        &n.to_string(),
+        "--start-timeout-ms",
+        "120000",
+    ])?;
+    p.s.spec()
+}
+
+fn row(
+    mode: &str,
+    n: usize,
+    plant: &env_sim::PlantView,
+    agents: &[agent_daemon::AgentView],
+) -> Row {
+    let mean = |f: &dyn Fn(&agent_daemon::AgentView) -> f64| {
+        agents.iter().map(f).sum::<f64>() / agents.len().max(1) as f64
+    };
+    Row {
+        mode: mode.to_owned(),
+        n,
+        rounds: plant.rounds_run,
+        rps: plant.rounds_run as f64 / plant.elapsed_s.max(1e-9),
+        wait_ms: plant.wait_ms_sum / plant.rounds_run.max(1) as f64,
+        agent_ms: mean(&|a| a.counters.round_ms_sum / a.counters.timed_rounds.max(1) as f64),
+        gossip_ms: mean(&|a| a.counters.gossip_ms_sum / a.counters.timed_rounds.max(1) as f64),
+    }
+}
+
+fn scratch_dir(tag: &str) -> Result<PathBuf> {
+    let d = std::env::temp_dir().join(format!("netmarl-bench-{}-{tag}", std::process::id()));
+    if d.exists() {
+        std::fs::remove_dir_all(&d)?;
+    }
+    std::fs::create_dir_all(&d)?;
+    Ok(d)
+}
+
+/// Median zenoh put → callback → put → callback round trip between two peers over tcp loopback, ms.
+async fn zenoh_floor(port: u16, pings: usize) -> Result<(f64, f64)> {
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let a = zenoh::open(protocol::zenoh_config(&NetOptions {
+        listen: vec![ep.clone()],
+        ..NetOptions::default()
+    })?)
+    .await
+    .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let b = zenoh::open(protocol::zenoh_config(&NetOptions {
+        connect: vec![ep],
+        ..NetOptions::default()
+    })?)
+    .await
+    .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let bs = b.clone();
+    let _echo = b
+        .declare_subscriber("netmarl-bench/ping")
+        .callback(move |s| {
+            let _ = bs
+                .put("netmarl-bench/pong", s.payload().clone())
+                .express(true)
+                .wait();
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Instant>(16);
+    let _pong = a
+        .declare_subscriber("netmarl-bench/pong")
+        .callback(move |_| {
+            let _ = tx.try_send(Instant::now());
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let payload = vec![7u8; 128];
+    let mut rtts = Vec::with_capacity(pings);
+    for k in 0..pings + 200 {
+        let t = Instant::now();
+        a.put("netmarl-bench/ping", payload.clone())
+            .express(true)
+            .await
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        let got = tokio::task::block_in_place(|| rx.recv_timeout(Duration::from_secs(2)))
+            .context("no pong within 2 s")?;
+        if k >= 200 {
+            rtts.push(got.duration_since(t).as_secs_f64() * 1e3);
+        }
+    }
+    rtts.sort_by(f64::total_cmp);
+    let (p50, p99) = (rtts[rtts.len() / 2], rtts[rtts.len() * 99 / 100]);
+    a.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    b.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    Ok((p50, p99))
+}
+
+fn processes_run(n: usize, rounds: u64, l: &Layout, dir: &std::path::Path) -> Result<Row> {
+    let exe = std::env::current_exe()?;
+    let out = |name: &str| std::fs::File::create(dir.join(name));
+    let mut agents = Vec::new();
+    for i in 0..n {
+        let mut c = std::process::Command::new(&exe);
+        c.args([
+            "agent",
+            "--id",
+            &i.to_string(),
+            "--run",
+            "bench",
+            "--listen",
+            &l.agent_listen[i],
+        ]);
+        for e in &l.agent_connect[i] {
+            c.args(["--connect", e]);
+        }
+        c.arg("--data-dir")
+            .arg(dir)
+            .stdout(out(&format!("agent{i}.out"))?)
+            .stderr(out(&format!("agent{i}.log"))?);
+        agents.push(c.spawn()?);
+    }
+    let status = std::process::Command::new(&exe)
+        .args([
+            "plant",
+            "--run",
+            "bench",
+            "--n",
+            &n.to_string(),
+            "--rounds",
+            &rounds.to_string(),
+            "--start-timeout-ms",
+            "120000",
+            "--listen",
+            &l.plant_listen,
+        ])
+        .arg("--data-dir")
+        .arg(dir)
+        .stdout(out("plant.out")?)
+        .stderr(out("plant.log")?)
+        .status()?;
+    for a in &agents {
+        let _ = std::process::Command::new("kill")
+            .args(["-TERM", &a.id().to_string()])
+            .status();
+    }
+    for a in &mut agents {
+        a.wait()?;
+    }
+    if !status.success() {
+        bail!("plant exited with {status}; logs in {}", dir.display());
+    }
+    let last = |name: &str| -> Result<String> {
+        let text = std::fs::read_to_string(dir.join(name))?;
+        text.lines()
+            .last()
+            .map(str::to_owned)
+            .with_context(|| format!("{name} printed nothing"))
+    };
+    let plant: env_sim::PlantView = serde_json::from_str(&last("plant.out")?)?;
+    let views: Vec<agent_daemon::AgentView> = (0..n)
+        .map(|i| Ok(serde_json::from_str(&last(&format!("agent{i}.out"))?)?))
+        .collect::<Result<_>>()?;
+    Ok(row("multi-process", n, &plant, &views))
+}
+
+/// Runs the benchmark and prints the table.
+pub fn run(args: BenchNetArgs) -> Result<ExitCode> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    let (p50, p99) = rt.block_on(zenoh_floor(args.base_port, args.pings))?;
+    println!(
+        "zenoh pub/sub round trip over tcp loopback (128 B, {} pings): p50 {p50:.3} ms, p99 {p99:.3} ms; one-hop floor = p50/2 = {:.3} ms",
+        args.pings,
+        p50 / 2.0
+    );
+    let mut rows = Vec::new();
+    for &n in &args.n {
+        let spec = spec_for(n)?;
+        let l = roles::layout(n, args.base_port + 10, args.base_port + 2000)?;
+        let dir = scratch_dir(&format!("e{n}"))?;
+        let (plant, agents) = rt.block_on(roles::run_embedded(
+            spec,
+            &l,
+            &dir,
+            Some(args.rounds),
+            false,
+            std::future::pending(),
+        ));
+        let plant = plant?;
+        let agents: Vec<_> = agents.into_iter().collect::<Result<_>>()?;
+        rows.push(row("embedded", n, &plant, &agents));
+        let _ = std::fs::remove_dir_all(&dir);
+        eprintln!("embedded N = {n}: done");
+    }
+    if args.processes_n > 0 {
+        let n = args.processes_n;
+        let l = roles::layout(n, args.base_port + 500, args.base_port + 3000)?;
+        let dir = scratch_dir("p")?;
+        rows.push(processes_run(n, args.rounds, &l, &dir)?);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+    let floor = p50 / 2.0;
+    println!(
+        "\n| mode | N | rounds | rounds/s | round T (ms) | plant wait W (ms) | agent round P (ms) | gossip phase G (ms) | plant hops W−P (ms) | T / (3 × floor) |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|");
+    for r in &rows {
+        let t = 1e3 / r.rps;
+        println!(
+            "| {} | {} | {} | {:.0} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.1} |",
+            r.mode,
+            r.n,
+            r.rounds,
+            r.rps,
+            t,
+            r.wait_ms,
+            r.agent_ms,
+            r.gossip_ms,
+            r.wait_ms - r.agent_ms,
+            t / (3.0 * floor)
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
