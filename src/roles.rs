@@ -93,6 +93,30 @@ pub struct SpecArgs {
 }
 
 impl SpecArgs {
+    /// These flags as command-line arguments (to start a `netmarl plant` with them).
+    pub fn to_args(&self) -> Vec<String> {
+        let pairs: [(&str, String); 14] = [
+            ("--run", self.run.clone()),
+            ("--n", self.n.to_string()),
+            ("--seed", self.seed.to_string()),
+            ("--critic", self.critic.to_string()),
+            ("--actor", self.actor.to_string()),
+            ("--weights", self.weights.to_string()),
+            ("--topology", self.topology.to_string()),
+            ("--reward", self.reward.to_string()),
+            ("--t0", self.t0.to_string()),
+            ("--gossip-deadline-ms", self.gossip_deadline_ms.to_string()),
+            ("--action-deadline-ms", self.action_deadline_ms.to_string()),
+            ("--period-ms", self.period_ms.to_string()),
+            ("--start-timeout-ms", self.start_timeout_ms.to_string()),
+            ("--checkpoint-every", self.checkpoint_every.to_string()),
+        ];
+        pairs
+            .into_iter()
+            .flat_map(|(k, v)| [k.to_owned(), v])
+            .collect()
+    }
+
     /// The run spec these flags describe.
     pub fn spec(&self) -> Result<RunSpec> {
         let config = RunConfig {
@@ -482,44 +506,7 @@ fn up_processes(args: &UpArgs, spec: &RunSpec, l: &Layout) -> Result<ExitCode> {
     let exe = std::env::current_exe().context("cannot find the netmarl binary")?;
     let s = &args.spec;
     let mut plant_cmd = std::process::Command::new(&exe);
-    plant_cmd.arg("plant").args([
-        "--run",
-        &spec.run,
-        "--n",
-        &s.n.to_string(),
-        "--seed",
-        &s.seed.to_string(),
-    ]);
-    plant_cmd.args([
-        "--critic",
-        &s.critic.to_string(),
-        "--actor",
-        &s.actor.to_string(),
-        "--weights",
-        &s.weights.to_string(),
-    ]);
-    plant_cmd.args([
-        "--topology",
-        &s.topology.to_string(),
-        "--reward",
-        &s.reward.to_string(),
-        "--t0",
-        &s.t0.to_string(),
-    ]);
-    plant_cmd.args([
-        "--gossip-deadline-ms",
-        &s.gossip_deadline_ms.to_string(),
-        "--action-deadline-ms",
-        &s.action_deadline_ms.to_string(),
-    ]);
-    plant_cmd.args([
-        "--period-ms",
-        &s.period_ms.to_string(),
-        "--start-timeout-ms",
-        &s.start_timeout_ms.to_string(),
-        "--checkpoint-every",
-        &s.checkpoint_every.to_string(),
-    ]);
+    plant_cmd.arg("plant").args(s.to_args());
     plant_cmd
         .args([
             "--listen",
@@ -613,4 +600,68 @@ fn up_processes(args: &UpArgs, spec: &RunSpec, l: &Layout) -> Result<ExitCode> {
     } else {
         ExitCode::SUCCESS
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct P {
+        #[command(flatten)]
+        s: SpecArgs,
+    }
+
+    #[test]
+    fn spec_flags_round_trip_through_to_args() {
+        let a = P::try_parse_from([
+            "x",
+            "--n",
+            "7",
+            "--critic",
+            "paper",
+            "--topology",
+            "0-1,1-2",
+            "--t0",
+            "1",
+            "--period-ms",
+            "5",
+        ])
+        .unwrap();
+        let mut argv = vec!["x".to_owned()];
+        argv.extend(a.s.to_args());
+        let b = P::try_parse_from(argv).unwrap();
+        assert_eq!(a.s.spec().unwrap(), b.s.spec().unwrap());
+    }
+
+    #[test]
+    fn deadlines_must_leave_room_for_the_gossip_wait() {
+        let a = P::try_parse_from([
+            "x",
+            "--gossip-deadline-ms",
+            "500",
+            "--action-deadline-ms",
+            "400",
+        ])
+        .unwrap();
+        let err = a.s.spec().unwrap_err().to_string();
+        assert!(err.contains("must exceed --gossip-deadline-ms"), "{err}");
+    }
+
+    #[test]
+    fn one_dialer_per_edge() {
+        let l = layout(4, 30000, 31000).unwrap();
+        assert_eq!(
+            l.agent_connect[0],
+            vec![
+                "tcp/127.0.0.1:30000",
+                "tcp/127.0.0.1:30002",
+                "tcp/127.0.0.1:30003",
+                "tcp/127.0.0.1:30004"
+            ]
+        );
+        assert_eq!(l.agent_connect[3], vec!["tcp/127.0.0.1:30000"]);
+        assert!(layout(10, 65530, 1000).is_err());
+    }
 }
