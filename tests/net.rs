@@ -448,7 +448,7 @@ fn bad_peer(
     k: usize,
     round_of: impl Fn() -> u64 + Send + 'static,
     stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
-) -> std::thread::JoinHandle<u64> {
+) -> std::thread::JoinHandle<(u64, u64)> {
     std::thread::spawn(move || {
         let rt = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(1)
@@ -464,6 +464,20 @@ fn bad_peer(
                 .await
                 .unwrap();
             let keys = protocol::Keys::new("t").unwrap();
+            // It also listens to the agents' telemetry, as a dashboard would.
+            let telemetry = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+            let t = telemetry.clone();
+            let _sub = session
+                .declare_subscriber(keys.telemetries())
+                .callback(move |s| {
+                    if serde_json::from_slice::<protocol::TelemetryMsg>(&s.payload().to_bytes())
+                        .is_ok()
+                    {
+                        t.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    }
+                })
+                .await
+                .unwrap();
             let mut sent = 0u64;
             while !stop.load(std::sync::atomic::Ordering::SeqCst) {
                 let now = round_of();
@@ -530,7 +544,7 @@ fn bad_peer(
                 tokio::time::sleep(Duration::from_millis(20)).await;
             }
             session.close().await.unwrap();
-            sent
+            (sent, telemetry.load(std::sync::atomic::Ordering::Relaxed))
         })
     })
 }
@@ -563,7 +577,11 @@ fn bad_gossip_is_rejected_by_reason_and_never_mixed() {
     let done = c.plant.finish(Duration::from_secs(300));
     assert_eq!(done["finished"], true, "{done}");
     stop.store(true, std::sync::atomic::Ordering::SeqCst);
-    let sent = peer.join().unwrap();
+    let (sent, telemetry) = peer.join().unwrap();
+    assert!(
+        telemetry > 0,
+        "the agents' telemetry is readable by any peer of the run"
+    );
     assert_equals_simulator(&c, &spec.config(), rounds);
     for i in 0..spec.n {
         let st = c.agent_state(i).unwrap();
@@ -590,7 +608,7 @@ fn bad_gossip_is_rejected_by_reason_and_never_mixed() {
         eprintln!("agent {i}: rejected {rejected}");
     }
     eprintln!(
-        "bad peer sent {sent} messages; the 4 honest agents equal the simulator after {rounds} rounds"
+        "bad peer sent {sent} messages and read {telemetry} telemetry samples; the 4 honest agents equal the simulator after {rounds} rounds"
     );
 }
 

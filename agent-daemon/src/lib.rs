@@ -666,6 +666,25 @@ impl Driver {
             v.counters.gossip_ms_sum += gossip_ms;
         }
         self.act(agent, round + 1).await?;
+        let telemetry = {
+            let v = self.shared.view.lock().expect("view lock");
+            protocol::TelemetryMsg {
+                v: PROTOCOL_VERSION,
+                round: round + 1,
+                agent: self.me,
+                steps: v.steps,
+                mu: v.mu,
+                td_error: v.td_error,
+                degree: v.degree,
+                neighbours: v.neighbours.clone(),
+                missing: v.missing.clone(),
+            }
+        };
+        self.session
+            .put(self.keys.telemetry(self.me), protocol::encode(&telemetry))
+            .congestion_control(zenoh::qos::CongestionControl::Drop)
+            .await
+            .map_err(zerr)?;
         let took = started.elapsed().as_secs_f64();
         self.shared.round_seconds.observe(took);
         {

@@ -10,6 +10,7 @@
 //! | `alive/plant`, `alive/agent/<i>` | each process | liveliness tokens (presence) |
 //! | `ready/agent/<i>` | agent i | liveliness token: it sees every other agent |
 //! | `state/<i>` | agent i (queryable) | its full state, JSON |
+//! | `telemetry/<i>` | agent i | [`crate::wire::TelemetryMsg`] after every round (for dashboards) |
 //!
 //! The sender's id is in the key; decoders check it against the payload.
 
@@ -93,6 +94,14 @@ impl Keys {
     /// Every agent's readiness token.
     pub fn ready_agents(&self) -> String {
         format!("{}/ready/agent/*", self.prefix)
+    }
+    /// Agent i's per-round telemetry.
+    pub fn telemetry(&self, i: usize) -> String {
+        format!("{}/telemetry/{i}", self.prefix)
+    }
+    /// Every agent's telemetry.
+    pub fn telemetries(&self) -> String {
+        format!("{}/telemetry/*", self.prefix)
     }
     /// Agent i's state queryable.
     pub fn state(&self, i: usize) -> String {

@@ -12,6 +12,7 @@ pub use keys::Keys;
 pub use net::{NetOptions, zenoh_config};
 pub use wire::{
     ActionMsg, GossipMsg, PROTOCOL_VERSION, PlantMsg, Reject, RejectCounters, RewardMsg, RunSpec,
-    Timing, Window, decode_action, decode_gossip, decode_plant, decode_reward, encode,
+    TelemetryMsg, Timing, Window, decode_action, decode_gossip, decode_plant, decode_reward,
+    encode,
 };
 pub use zenoh;

@@ -143,6 +143,30 @@ pub struct GossipMsg {
     pub w: Vec<f64>,
 }
 
+/// What an agent reports after each round: small, for dashboards and tools.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TelemetryMsg {
+    /// Protocol version.
+    pub v: u32,
+    /// Round whose action was just sent.
+    pub round: u64,
+    /// Agent id.
+    pub agent: usize,
+    /// Learning steps done.
+    pub steps: u64,
+    /// Average-reward estimate.
+    pub mu: f64,
+    /// Last TD error.
+    pub td_error: f64,
+    /// Intended degree this round.
+    pub degree: usize,
+    /// `N_i(t)`: neighbours heard and mixed this round.
+    pub neighbours: Vec<usize>,
+    /// Intended neighbours that missed the gossip deadline.
+    pub missing: Vec<usize>,
+}
+
 /// Why a message was refused.
 #[derive(Clone, Copy, Debug, Error, PartialEq, Eq)]
 pub enum Reject {
