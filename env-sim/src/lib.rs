@@ -506,7 +506,14 @@ async fn finish(
     if let Some(h) = http {
         h.abort();
     }
-    let view = shared.view.lock().expect("view lock").clone();
+    let mut view = shared.view.lock().expect("view lock").clone();
+    view.alive = shared
+        .alive
+        .lock()
+        .expect("alive lock")
+        .iter()
+        .copied()
+        .collect();
     session.close().await.map_err(zerr)?;
     Ok(view)
 }
