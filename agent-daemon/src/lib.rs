@@ -164,7 +164,8 @@ pub(crate) struct Shared {
 }
 
 impl Shared {
-    pub(crate) fn view_json(&self) -> String {
+    /// The view with the parts other threads keep (peers, rejections, drops) filled in.
+    pub(crate) fn view(&self) -> AgentView {
         let mut v = self.view.lock().expect("view lock").clone();
         v.peers_alive = self
             .alive
@@ -181,7 +182,18 @@ impl Shared {
             .map(|(r, c)| (r.to_owned(), c))
             .collect();
         v.counters.events_dropped = self.events_dropped.load(Ordering::Relaxed);
-        serde_json::to_string(&v).expect("view serialises")
+        v
+    }
+
+    pub(crate) fn view_json(&self) -> String {
+        serde_json::to_string(&self.view()).expect("view serialises")
+    }
+
+    /// Hands a decoded event to the round loop, counting it when the queue is full.
+    fn forward(&self, tx: &mpsc::Sender<Event>, ev: Event) {
+        if tx.try_send(ev).is_err() {
+            self.events_dropped.fetch_add(1, Ordering::Relaxed);
+        }
     }
 }
 
@@ -316,11 +328,7 @@ pub async fn run(
         .declare_subscriber(keys.plant())
         .callback(
             move |sample| match wire::decode_plant(&sample.payload().to_bytes(), n) {
-                Ok(msg) => {
-                    if txp.try_send(Event::Plant(msg)).is_err() {
-                        sh.events_dropped.fetch_add(1, Ordering::Relaxed);
-                    }
-                }
+                Ok(msg) => sh.forward(&txp, Event::Plant(msg)),
                 Err(r) => log_reject(&sh, r, "plant"),
             },
         )
@@ -335,11 +343,7 @@ pub async fn run(
                 .parse_agent("reward", sample.key_expr().as_str())
                 .unwrap_or(usize::MAX);
             match wire::decode_reward(&sample.payload().to_bytes(), key, me) {
-                Ok(msg) => {
-                    if tx.try_send(Event::Reward(msg.round, msg.reward)).is_err() {
-                        sh.events_dropped.fetch_add(1, Ordering::Relaxed);
-                    }
-                }
+                Ok(msg) => sh.forward(&tx, Event::Reward(msg.round, msg.reward)),
                 Err(r) => log_reject(&sh, r, "reward"),
             }
         })
@@ -475,19 +479,7 @@ pub async fn run(
     }
     session.close().await.map_err(zerr)?;
     result?;
-    let view: AgentView = {
-        let mut v = shared.view.lock().expect("view lock").clone();
-        v.peers_alive = shared
-            .alive
-            .lock()
-            .expect("alive lock")
-            .iter()
-            .copied()
-            .collect();
-        v.counters.events_dropped = shared.events_dropped.load(Ordering::Relaxed);
-        v
-    };
-    Ok(view)
+    Ok(shared.view())
 }
 
 fn log_reject(sh: &Shared, r: Reject, what: &str) {

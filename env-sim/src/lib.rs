@@ -142,7 +142,8 @@ pub(crate) struct Shared {
 }
 
 impl Shared {
-    pub(crate) fn view_json(&self) -> String {
+    /// The view with the live agents (kept by the liveliness callback) filled in.
+    pub(crate) fn view(&self) -> PlantView {
         let mut v = self.view.lock().expect("view lock").clone();
         v.alive = self
             .alive
@@ -151,7 +152,11 @@ impl Shared {
             .iter()
             .copied()
             .collect();
-        serde_json::to_string(&v).expect("view serialises")
+        v
+    }
+
+    pub(crate) fn view_json(&self) -> String {
+        serde_json::to_string(&self.view()).expect("view serialises")
     }
 }
 
@@ -506,14 +511,7 @@ async fn finish(
     if let Some(h) = http {
         h.abort();
     }
-    let mut view = shared.view.lock().expect("view lock").clone();
-    view.alive = shared
-        .alive
-        .lock()
-        .expect("alive lock")
-        .iter()
-        .copied()
-        .collect();
+    let view = shared.view();
     session.close().await.map_err(zerr)?;
     Ok(view)
 }
