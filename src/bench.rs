@@ -241,6 +241,7 @@ pub fn run(args: BenchNetArgs) -> Result<ExitCode> {
             &dir,
             Some(args.rounds),
             false,
+            None,
             std::future::pending(),
         ));
         let plant = plant?;

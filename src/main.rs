@@ -25,6 +25,8 @@ enum Command {
     Plant(roles::PlantArgs),
     /// Run one agent daemon.
     Agent(roles::AgentArgs),
+    /// Run the dashboard: REST API, Prometheus metrics, history and the live page.
+    Dashboard(roles::DashboardArgs),
     /// Benchmark the networked runtime: rounds/s and per-phase latency vs the zenoh floor.
     BenchNet(bench::BenchNetArgs),
     /// Reproduce the paper's Section V experiment (networked vs centralized, EPG vs SPG).
@@ -46,6 +48,7 @@ fn main() -> ExitCode {
         Command::BenchNet(args) => bench::run(args),
         Command::Plant(args) => roles::plant(args),
         Command::Agent(args) => roles::agent(args),
+        Command::Dashboard(args) => roles::dashboard(args),
     };
     match result {
         Ok(code) => code,

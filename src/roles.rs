@@ -197,6 +197,116 @@ pub struct AgentArgs {
     spec_timeout_s: u64,
 }
 
+/// `netmarl dashboard`.
+#[derive(Debug, Args)]
+pub struct DashboardArgs {
+    /// Run id.
+    #[arg(long, default_value = "default", env = "NETMARL_RUN")]
+    run: String,
+    #[command(flatten)]
+    net: NetArgs,
+    /// HTTP address of the API and the page (keep it on 127.0.0.1 unless a proxy guards it).
+    #[arg(long, default_value = DEFAULT_DASHBOARD, env = "NETMARL_DASHBOARD_ADDR")]
+    http: SocketAddr,
+    /// History database (SQLite); curves survive a restart.
+    #[arg(long, default_value = "netmarl-data/dashboard.sqlite", env = "NETMARL_DASHBOARD_DB")]
+    db: PathBuf,
+    /// Keep no history (no database file).
+    #[arg(long)]
+    no_history: bool,
+    /// Rows kept per history series (oldest dropped first).
+    #[arg(long, default_value_t = 100_000)]
+    retention: u64,
+    /// File holding the bearer token of the mutating endpoints (pause, resume).
+    #[arg(long, env = "NETMARL_DASHBOARD_TOKEN_FILE")]
+    token_file: Option<PathBuf>,
+    /// How long to wait for the plant's run spec, seconds.
+    #[arg(long, default_value_t = 60)]
+    spec_timeout_s: u64,
+}
+
+/// Where the dashboard listens unless told otherwise.
+pub const DEFAULT_DASHBOARD: &str = "127.0.0.1:18000";
+
+/// The bearer token: `NETMARL_DASHBOARD_TOKEN`, else the first line of `file`.
+fn read_token(file: Option<&Path>) -> Result<Option<String>> {
+    if let Ok(t) = std::env::var("NETMARL_DASHBOARD_TOKEN")
+        && !t.trim().is_empty()
+    {
+        return Ok(Some(t.trim().to_owned()));
+    }
+    let Some(file) = file else { return Ok(None) };
+    let text = std::fs::read_to_string(file)
+        .with_context(|| format!("cannot read the token file {}", file.display()))?;
+    let token = text.lines().next().unwrap_or("").trim().to_owned();
+    if token.len() < 16 {
+        bail!(
+            "the token in {} is shorter than 16 characters",
+            file.display()
+        );
+    }
+    Ok(Some(token))
+}
+
+/// A fresh random token written to `dir/dashboard.token` (mode 0600), unless one is set
+/// in the environment. Returns the file.
+fn ensure_token(dir: &Path) -> Result<PathBuf> {
+    use rand::Rng;
+    let path = dir.join("dashboard.token");
+    let token: String = (0..32)
+        .map(|_| format!("{:x}", rand::rng().random_range(0..16u8)))
+        .collect();
+    let mut opts = std::fs::OpenOptions::new();
+    opts.write(true).create(true).truncate(true);
+    #[cfg(unix)]
+    std::os::unix::fs::OpenOptionsExt::mode(&mut opts, 0o600);
+    use std::io::Write;
+    let mut f = opts
+        .open(&path)
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    writeln!(f, "{token}").with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(path)
+}
+
+fn dashboard_options(
+    run: &str,
+    net: NetOptions,
+    http: SocketAddr,
+    db: Option<PathBuf>,
+    token: Option<String>,
+) -> dashboard::DashboardOptions {
+    dashboard::DashboardOptions {
+        net,
+        db,
+        token,
+        ..dashboard::DashboardOptions::new(run, http)
+    }
+}
+
+/// `netmarl dashboard`.
+pub fn dashboard(args: DashboardArgs) -> Result<ExitCode> {
+    let token = read_token(args.token_file.as_deref())?;
+    if token.is_none() {
+        eprintln!(
+            "note: no token (NETMARL_DASHBOARD_TOKEN or --token-file): pause/resume answer 401"
+        );
+    }
+    let mut opts = dashboard_options(
+        &args.run,
+        args.net.options(),
+        args.http,
+        (!args.no_history).then_some(args.db),
+        token,
+    );
+    opts.retention = args.retention;
+    opts.spec_timeout = Duration::from_secs(args.spec_timeout_s);
+    println!("dashboard: http://{}/", args.http);
+    runtime()?
+        .block_on(dashboard::run(opts, shutdown_signal()))
+        .context("dashboard failed")?;
+    Ok(ExitCode::SUCCESS)
+}
+
 /// Resolves on Ctrl-C or SIGTERM (docker's stop signal).
 pub async fn shutdown_signal() {
     let ctrl_c = tokio::signal::ctrl_c();
@@ -284,9 +394,15 @@ pub struct UpArgs {
     /// Data directory (checkpoints); a rerun resumes from it.
     #[arg(long, default_value = "netmarl-data")]
     data_dir: PathBuf,
-    /// Delete the data directory's checkpoints first.
+    /// Delete the data directory's checkpoints and dashboard history first.
     #[arg(long)]
     fresh: bool,
+    /// Address of the dashboard (API, page, metrics).
+    #[arg(long, default_value = DEFAULT_DASHBOARD)]
+    dashboard: SocketAddr,
+    /// Run without the dashboard.
+    #[arg(long)]
+    no_dashboard: bool,
 }
 
 /// Endpoints and ports of a loopback deployment.
@@ -296,6 +412,18 @@ pub struct Layout {
     pub(crate) agent_connect: Vec<Vec<String>>,
     pub(crate) plant_http: SocketAddr,
     pub(crate) agent_http: Vec<SocketAddr>,
+}
+
+impl Layout {
+    /// The dashboard dials the plant and every agent (peers only see direct sessions).
+    pub fn dashboard_net(&self) -> NetOptions {
+        NetOptions {
+            connect: std::iter::once(self.plant_listen.clone())
+                .chain(self.agent_listen.iter().cloned())
+                .collect(),
+            ..NetOptions::default()
+        }
+    }
 }
 
 /// The loopback layout for `n` agents: zenoh ports from `base`, HTTP ports from `http`.
@@ -331,9 +459,14 @@ fn prepare_data_dir(dir: &Path, spec: &RunSpec, fresh: bool) -> Result<()> {
             std::fs::read_dir(dir).with_context(|| format!("cannot read {}", dir.display()))?
         {
             let p = entry?.path();
+            let history = p
+                .file_name()
+                .and_then(|f| f.to_str())
+                .is_some_and(|f| f.starts_with("dashboard.sqlite"));
             if p.extension()
                 .is_some_and(|e| e == "ckpt" || e == "prev" || e == "tmp")
                 || p == spec_file
+                || history
             {
                 std::fs::remove_file(&p)
                     .with_context(|| format!("cannot remove {}", p.display()))?;
@@ -389,11 +522,38 @@ pub fn up(args: UpArgs) -> Result<ExitCode> {
         "  data:   {} (checkpoints; a rerun resumes, --fresh starts over)",
         args.data_dir.display()
     );
+    let token_file = if args.no_dashboard {
+        None
+    } else {
+        let file = match std::env::var("NETMARL_DASHBOARD_TOKEN") {
+            Ok(t) if !t.trim().is_empty() => None,
+            _ => Some(ensure_token(&args.data_dir)?),
+        };
+        println!("  dashboard: http://{}/", args.dashboard);
+        match &file {
+            Some(f) => println!(
+                "  dashboard token (pause/resume): {} (new every start)",
+                f.display()
+            ),
+            None => println!("  dashboard token: from NETMARL_DASHBOARD_TOKEN"),
+        }
+        Some(file)
+    };
     println!("  progress is logged by the plant every second; Ctrl-C stops everything gracefully");
     if args.processes {
-        up_processes(&args, &spec, &l)
+        up_processes(&args, &spec, &l, token_file)
     } else {
-        up_embedded(&args, spec, &l)
+        let dash = match token_file {
+            Some(file) => Some(dashboard_options(
+                &spec.run,
+                l.dashboard_net(),
+                args.dashboard,
+                Some(args.data_dir.join("dashboard.sqlite")),
+                read_token(file.as_deref())?,
+            )),
+            None => None,
+        };
+        up_embedded(&args, spec, &l, dash)
     }
 }
 
@@ -405,6 +565,7 @@ pub async fn run_embedded(
     data_dir: &Path,
     rounds: Option<u64>,
     http: bool,
+    dashboard: Option<dashboard::DashboardOptions>,
     stop: impl std::future::Future<Output = ()>,
 ) -> (
     Result<env_sim::PlantView>,
@@ -444,6 +605,7 @@ pub async fn run_embedded(
         rounds,
     };
     let plant = tokio::spawn(env_sim::run(plant_opts, stopped(stop_rx.clone())));
+    let dash = dashboard.map(|opts| tokio::spawn(dashboard::run(opts, stopped(stop_rx.clone()))));
     tokio::pin!(plant);
     tokio::pin!(stop);
     let plant_result = tokio::select! {
@@ -459,6 +621,13 @@ pub async fn run_embedded(
         Ok(r) => r.context("plant"),
         Err(e) => Err(anyhow::anyhow!("plant task: {e}")),
     };
+    if let Some(d) = dash {
+        match d.await {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => eprintln!("error: dashboard: {e}"),
+            Err(e) => eprintln!("error: dashboard task: {e}"),
+        }
+    }
     let mut views = Vec::new();
     for (i, a) in agents.into_iter().enumerate() {
         views.push(match a.await {
@@ -469,13 +638,19 @@ pub async fn run_embedded(
     (plant_view, views)
 }
 
-fn up_embedded(args: &UpArgs, spec: RunSpec, l: &Layout) -> Result<ExitCode> {
+fn up_embedded(
+    args: &UpArgs,
+    spec: RunSpec,
+    l: &Layout,
+    dashboard: Option<dashboard::DashboardOptions>,
+) -> Result<ExitCode> {
     let (plant, agents) = runtime()?.block_on(run_embedded(
         spec,
         l,
         &args.data_dir,
         args.rounds,
         true,
+        dashboard,
         shutdown_signal(),
     ));
     let mut failed = false;
@@ -502,7 +677,12 @@ fn up_embedded(args: &UpArgs, spec: RunSpec, l: &Layout) -> Result<ExitCode> {
     })
 }
 
-fn up_processes(args: &UpArgs, spec: &RunSpec, l: &Layout) -> Result<ExitCode> {
+fn up_processes(
+    args: &UpArgs,
+    spec: &RunSpec,
+    l: &Layout,
+    token_file: Option<Option<PathBuf>>,
+) -> Result<ExitCode> {
     let exe = std::env::current_exe().context("cannot find the netmarl binary")?;
     let s = &args.spec;
     let mut plant_cmd = std::process::Command::new(&exe);
@@ -542,6 +722,28 @@ fn up_processes(args: &UpArgs, spec: &RunSpec, l: &Layout) -> Result<ExitCode> {
         children.push(
             c.spawn()
                 .with_context(|| format!("cannot start agent {i}"))?,
+        );
+    }
+    if let Some(file) = token_file {
+        let mut c = std::process::Command::new(&exe);
+        c.args([
+            "dashboard",
+            "--run",
+            &spec.run,
+            "--http",
+            &args.dashboard.to_string(),
+        ]);
+        for e in l.dashboard_net().connect {
+            c.args(["--connect", &e]);
+        }
+        c.arg("--db").arg(args.data_dir.join("dashboard.sqlite"));
+        if let Some(f) = file {
+            c.arg("--token-file").arg(f);
+        }
+        children.push(
+            c.stdout(std::process::Stdio::null())
+                .spawn()
+                .context("cannot start the dashboard")?,
         );
     }
     let plant = plant_cmd

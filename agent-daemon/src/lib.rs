@@ -16,15 +16,16 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use marl_core::critic::CriticPoint;
 use marl_core::{Agent, AgentError, AgentSnapshot, Model, Observation, Received};
 use protocol::checkpoint::{self, Loaded};
 use protocol::wire::{self, Window};
 use protocol::zenoh::{self, Wait};
+pub use protocol::{AgentView, Counters};
 use protocol::{
     ActionMsg, GossipMsg, Keys, NetOptions, PROTOCOL_VERSION, PlantMsg, Reject, RejectCounters,
     RunSpec,
 };
-use serde::{Deserialize, Serialize};
 use thiserror::Error;
 use tokio::sync::{Notify, mpsc};
 use tracing::{info, warn};
@@ -86,70 +87,6 @@ fn zerr(e: impl std::fmt::Display) -> DaemonError {
     DaemonError::Zenoh(e.to_string())
 }
 
-/// What the agent exposes on `/state` and its `state/<i>` queryable.
-#[derive(Clone, Debug, Default, Serialize, Deserialize)]
-pub struct AgentView {
-    /// Agent id.
-    pub id: usize,
-    /// Run id.
-    pub run: String,
-    /// Last round whose action was sent.
-    pub round: u64,
-    /// Learning steps done.
-    pub steps: u64,
-    /// Policy parameters.
-    pub theta: Vec<f64>,
-    /// Critic parameters.
-    pub w: Vec<f64>,
-    /// Average-reward estimate.
-    pub mu: f64,
-    /// TD error of the last step.
-    pub td_error: f64,
-    /// Intended degree last round.
-    pub degree: usize,
-    /// `N_i(t)` last round (heard and mixed).
-    pub neighbours: Vec<usize>,
-    /// Consensus weights last round, `(j, c_ij)`.
-    pub weights: Vec<(usize, f64)>,
-    /// Intended neighbours whose gossip missed the deadline last round.
-    pub missing: Vec<usize>,
-    /// Agents whose liveliness token this agent sees (direct sessions).
-    pub peers_alive: Vec<usize>,
-    /// Gossip messages mixed, per sender.
-    pub mixed_from: BTreeMap<usize, u64>,
-    /// Counters.
-    pub counters: Counters,
-    /// Round of the last checkpoint written.
-    pub checkpoint_round: Option<u64>,
-    /// Round and learning steps restored from a checkpoint at start.
-    pub restored: Option<(u64, u64)>,
-}
-
-/// Event counters of one agent.
-#[derive(Clone, Debug, Default, Serialize, Deserialize)]
-pub struct Counters {
-    /// Rounds completed (action sent).
-    pub rounds: u64,
-    /// Gossip messages sent.
-    pub gossip_sent: u64,
-    /// Gossip messages accepted by the decoder.
-    pub gossip_received: u64,
-    /// Rejections by reason (gossip, plant, reward).
-    pub rejected: BTreeMap<String, u64>,
-    /// Times the transition chain was restarted (missed rounds, restarts).
-    pub resyncs: u64,
-    /// Rounds where the gossip deadline passed before every expected neighbour delivered.
-    pub gossip_timeouts: u64,
-    /// Events dropped because the event queue was full.
-    pub events_dropped: u64,
-    /// Sum over learning rounds of the time from observation to action, ms.
-    pub round_ms_sum: f64,
-    /// Sum over learning rounds of the gossip phase (send to mix), ms.
-    pub gossip_ms_sum: f64,
-    /// Learning rounds timed.
-    pub timed_rounds: u64,
-}
-
 /// Shared between the round loop, zenoh callbacks and the HTTP handlers.
 pub(crate) struct Shared {
     view: Mutex<AgentView>,
@@ -207,43 +144,6 @@ const EVENT_QUEUE: usize = 1024;
 /// Rewards and steps kept while waiting for their partner message.
 const PENDING_ROUNDS: usize = 8;
 
-/// Fetches the run spec from the plant's queryable, retrying until `timeout`.
-pub async fn fetch_spec(
-    session: &zenoh::Session,
-    keys: &Keys,
-    timeout: Duration,
-) -> Result<RunSpec, DaemonError> {
-    let started = Instant::now();
-    loop {
-        let replies = session
-            .get(keys.spec())
-            .timeout(Duration::from_millis(500))
-            .await
-            .map_err(zerr)?;
-        while let Ok(reply) = replies.recv_async().await {
-            if let Ok(sample) = reply.result() {
-                let spec: RunSpec = serde_json::from_slice(&sample.payload().to_bytes())
-                    .map_err(|e| DaemonError::Spec(format!("undecodable: {e}")))?;
-                if spec.v != PROTOCOL_VERSION {
-                    return Err(DaemonError::Spec(format!(
-                        "protocol version {} (this build speaks {PROTOCOL_VERSION})",
-                        spec.v
-                    )));
-                }
-                return Ok(spec);
-            }
-        }
-        if started.elapsed() > timeout {
-            return Err(DaemonError::Spec(format!(
-                "no plant answered on {} within {:?}",
-                keys.spec(),
-                timeout
-            )));
-        }
-        tokio::time::sleep(Duration::from_millis(200)).await;
-    }
-}
-
 /// Runs agent `opts.id` until `shutdown` resolves; checkpoints on the way out and
 /// returns its final view.
 pub async fn run(
@@ -261,7 +161,7 @@ pub async fn run(
         .await
         .map_err(zerr)?;
     let spec = tokio::select! {
-        s = fetch_spec(&session, &keys, opts.spec_timeout) => s?,
+        s = protocol::fetch_spec(&session, &keys, opts.spec_timeout) => s.map_err(|e| DaemonError::Spec(e.to_string()))?,
         () = tokio::time::sleep(opts.spec_timeout + Duration::from_secs(1)) => return Err(DaemonError::Spec("timed out".into())),
     };
     let model = Model::new(spec.config.clone()).map_err(|e| DaemonError::Spec(e.to_string()))?;
@@ -308,7 +208,8 @@ pub async fn run(
             prometheus_client::metrics::histogram::exponential_buckets(0.0005, 2.0, 14),
         ),
     });
-    update_view(&shared, &agent);
+    let probe = model.probe_point();
+    update_view(&shared, &agent, &probe);
     let http = match opts.http {
         Some(addr) => Some(
             http::serve(addr, shared.clone())
@@ -457,6 +358,7 @@ pub async fn run(
         rewards: BTreeMap::new(),
         ckpt_path,
         last_ckpt_round: restored.map(|r| r.0),
+        probe,
     };
     tokio::pin!(shutdown);
     let result = loop {
@@ -490,8 +392,9 @@ fn log_reject(sh: &Shared, r: Reject, what: &str) {
     }
 }
 
-fn update_view(shared: &Shared, agent: &Agent) {
+fn update_view(shared: &Shared, agent: &Agent, probe: &CriticPoint) {
     let mut v = shared.view.lock().expect("view lock");
+    v.q_probe = probe.q(agent.w());
     v.steps = agent.steps();
     v.theta = agent.theta().to_vec();
     v.w = agent.w().iter().copied().collect();
@@ -509,6 +412,7 @@ struct Driver {
     rewards: BTreeMap<u64, f64>,
     ckpt_path: PathBuf,
     last_ckpt_round: Option<u64>,
+    probe: CriticPoint,
 }
 
 impl Driver {
@@ -654,10 +558,12 @@ impl Driver {
             }
             v.weights = report.weights;
             v.missing = report.missing;
+            v.disagreement = report.disagreement;
             v.counters.gossip_timeouts += u64::from(timed_out);
             v.counters.gossip_ms_sum += gossip_ms;
         }
         self.act(agent, round + 1).await?;
+        let took = started.elapsed().as_secs_f64();
         let telemetry = {
             let v = self.shared.view.lock().expect("view lock");
             protocol::TelemetryMsg {
@@ -670,6 +576,9 @@ impl Driver {
                 degree: v.degree,
                 neighbours: v.neighbours.clone(),
                 missing: v.missing.clone(),
+                disagreement: v.disagreement,
+                q_probe: v.q_probe,
+                round_seconds: took,
             }
         };
         self.session
@@ -677,7 +586,6 @@ impl Driver {
             .congestion_control(zenoh::qos::CongestionControl::Drop)
             .await
             .map_err(zerr)?;
-        let took = started.elapsed().as_secs_f64();
         self.shared.round_seconds.observe(took);
         {
             let mut v = self.shared.view.lock().expect("view lock");
@@ -729,7 +637,7 @@ impl Driver {
             .express(true)
             .await
             .map_err(zerr)?;
-        update_view(&self.shared, agent);
+        update_view(&self.shared, agent, &self.probe);
         let mut v = self.shared.view.lock().expect("view lock");
         v.round = round;
         v.counters.rounds += 1;

@@ -12,7 +12,7 @@ use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::future::Future;
 use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -22,7 +22,8 @@ use protocol::checkpoint::{self, Loaded};
 use protocol::wire::{self, Window};
 use protocol::zenoh::{self, Wait};
 use protocol::{
-    ActionMsg, Keys, NetOptions, PROTOCOL_VERSION, PlantMsg, RejectCounters, RewardMsg, RunSpec,
+    ActionMsg, Command, ControlReply, Keys, NetOptions, PROTOCOL_VERSION, PlantMsg, PlantStatusMsg,
+    RejectCounters, RewardMsg, RunSpec,
 };
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -88,6 +89,12 @@ struct PlantCheckpoint {
     round: u64,
     /// State and noise stream.
     plant: Plant,
+    /// Sum of the averaged rewards of every round so far (the running average's numerator).
+    #[serde(default)]
+    reward_sum: f64,
+    /// Rounds in `reward_sum`.
+    #[serde(default)]
+    reward_rounds: u64,
 }
 
 /// What the plant exposes on `/state`.
@@ -109,8 +116,14 @@ pub struct PlantView {
     pub mean_reward: f64,
     /// Averaged reward over the last 100 rounds.
     pub mean_reward_window: f64,
+    /// Averaged reward over every round of the run (kept across plant restarts).
+    pub mean_reward_running: f64,
+    /// Whether the run is paused (`control` queryable).
+    pub paused: bool,
     /// Missing actions (actuator read 0), total.
     pub missing_actions: u64,
+    /// Missing actions in the last round.
+    pub last_missing: usize,
     /// Missing actions per agent.
     pub missing_by_agent: BTreeMap<usize, u64>,
     /// Agents whose liveliness the plant sees.
@@ -138,6 +151,8 @@ pub(crate) struct Shared {
     ready: Mutex<BTreeSet<usize>>,
     ready_notify: Notify,
     round_now: AtomicU64,
+    paused: AtomicBool,
+    resume_notify: Notify,
     wait_seconds: prometheus_client::metrics::histogram::Histogram,
 }
 
@@ -152,7 +167,25 @@ impl Shared {
             .iter()
             .copied()
             .collect();
+        v.paused = self.paused.load(Ordering::Acquire);
         v
+    }
+
+    /// The per-round status message for dashboards.
+    fn status(&self) -> PlantStatusMsg {
+        let v = self.view();
+        PlantStatusMsg {
+            v: PROTOCOL_VERSION,
+            round: v.round,
+            s: v.s,
+            reward: v.mean_reward,
+            reward_window: v.mean_reward_window,
+            reward_running: v.mean_reward_running,
+            rounds_per_second: v.rounds_per_second,
+            missing: v.last_missing,
+            alive: v.alive,
+            paused: v.paused,
+        }
     }
 
     pub(crate) fn view_json(&self) -> String {
@@ -170,9 +203,9 @@ pub async fn run(
     let model = Model::new(spec.config.clone())?;
     let n = model.cfg.n;
     let ckpt_path = opts.data_dir.join("plant.ckpt");
-    let (mut plant, mut round, restored) =
+    let (mut plant, mut round, restored, mut reward_sum, mut reward_rounds) =
         match checkpoint::load::<PlantCheckpoint>(&ckpt_path, CHECKPOINT_FORMAT)? {
-            Loaded::Fresh => (Plant::new(&model.cfg), 0, None),
+            Loaded::Fresh => (Plant::new(&model.cfg), 0, None, 0.0, 0),
             Loaded::Found {
                 body,
                 from_previous,
@@ -182,7 +215,13 @@ pub async fn run(
                     round = body.round,
                     from_previous, "plant resumed from checkpoint"
                 );
-                (body.plant, body.round, Some(body.round))
+                (
+                    body.plant,
+                    body.round,
+                    Some(body.round),
+                    body.reward_sum,
+                    body.reward_rounds,
+                )
             }
         };
     let shared = Arc::new(Shared {
@@ -192,6 +231,11 @@ pub async fn run(
             round,
             s: plant.state(),
             restored_round: restored,
+            mean_reward_running: if reward_rounds > 0 {
+                reward_sum / reward_rounds as f64
+            } else {
+                0.0
+            },
             ..PlantView::default()
         }),
         rejects: RejectCounters::default(),
@@ -201,6 +245,8 @@ pub async fn run(
         ready: Mutex::new(BTreeSet::new()),
         ready_notify: Notify::new(),
         round_now: AtomicU64::new(round),
+        paused: AtomicBool::new(false),
+        resume_notify: Notify::new(),
         wait_seconds: prometheus_client::metrics::histogram::Histogram::new(
             prometheus_client::metrics::histogram::exponential_buckets(0.0005, 2.0, 14),
         ),
@@ -280,6 +326,47 @@ pub async fn run(
         .await
         .map_err(zerr)?;
 
+    let sh = shared.clone();
+    let control_key = keys.control();
+    let reply_key = control_key.clone();
+    let _control_q = session
+        .declare_queryable(control_key)
+        .callback(move |q| {
+            let bytes = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+            let answer = match wire::decode_control(&bytes) {
+                Ok(req) => {
+                    match req.command {
+                        Command::Pause => sh.paused.store(true, Ordering::Release),
+                        Command::Resume => {
+                            sh.paused.store(false, Ordering::Release);
+                            sh.resume_notify.notify_one();
+                        }
+                        Command::Status => {}
+                    }
+                    let paused = sh.paused.load(Ordering::Acquire);
+                    info!(command = ?req.command, paused, "control request");
+                    Ok(protocol::encode(&ControlReply {
+                        v: PROTOCOL_VERSION,
+                        paused,
+                        round: sh.round_now.load(Ordering::Acquire),
+                    }))
+                }
+                Err(r) => {
+                    sh.rejects.count(r);
+                    Err(r.to_string())
+                }
+            };
+            let sent = match answer {
+                Ok(body) => q.reply(reply_key.clone(), body).wait(),
+                Err(e) => q.reply_err(e).wait(),
+            };
+            if let Err(e) = sent {
+                warn!("control reply failed: {e}");
+            }
+        })
+        .await
+        .map_err(zerr)?;
+
     tokio::pin!(shutdown);
     let timing = spec.timing.clone();
     // Start: every agent ready, or the start timeout.
@@ -292,7 +379,7 @@ pub async fn run(
             break;
         }
         tokio::select! {
-            () = &mut shutdown => return finish(&shared, &session, http, &ckpt_path, round, &plant).await,
+            () = &mut shutdown => return finish(&shared, &session, http, &ckpt_path, round, &plant, (reward_sum, reward_rounds)).await,
             _ = tokio::time::timeout_at(start_deadline, shared.ready_notify.notified()) => {}
         }
     }
@@ -322,7 +409,27 @@ pub async fn run(
     )
     .await
     .map_err(zerr)?;
+    let status_key = keys.plant_status();
     loop {
+        // Paused: hold before collecting the next round; say so every second.
+        if shared.paused.load(Ordering::Acquire) {
+            shared.view.lock().expect("view lock").paused = true;
+            info!(round, "paused");
+            loop {
+                let resumed = shared.resume_notify.notified();
+                if !shared.paused.load(Ordering::Acquire) {
+                    break;
+                }
+                publish(status_key.clone(), protocol::encode(&shared.status()))
+                    .await
+                    .map_err(zerr)?;
+                tokio::select! {
+                    () = &mut shutdown => return finish(&shared, &session, http, &ckpt_path, round, &plant, (reward_sum, reward_rounds)).await,
+                    _ = tokio::time::timeout(Duration::from_secs(1), resumed) => {}
+                }
+            }
+            info!(round, "resumed");
+        }
         let round_started = Instant::now();
         // Collect the actions of `round`.
         let deadline = tokio::time::Instant::now() + action_deadline;
@@ -340,7 +447,7 @@ pub async fn run(
                 break;
             }
             tokio::select! {
-                () = &mut shutdown => return finish(&shared, &session, http, &ckpt_path, round, &plant).await,
+                () = &mut shutdown => return finish(&shared, &session, http, &ckpt_path, round, &plant, (reward_sum, reward_rounds)).await,
                 r = tokio::time::timeout_at(deadline, notified) => if r.is_err() { break },
             }
         }
@@ -361,6 +468,8 @@ pub async fn run(
         }
         let out = plant.step(&model.env, &actions);
         let rbar = out.rewards.iter().sum::<f64>() / n as f64;
+        reward_sum += rbar;
+        reward_rounds += 1;
         // The next round's actions may arrive as soon as Step is out: open the window first.
         shared.round_now.store(round + 1, Ordering::Release);
         for (i, r) in out.rewards.iter().enumerate() {
@@ -404,6 +513,9 @@ pub async fn run(
             v.rounds_run = rounds_run;
             v.mean_reward = rbar;
             v.mean_reward_window = rewards_window.iter().sum::<f64>() / rewards_window.len() as f64;
+            v.mean_reward_running = reward_sum / reward_rounds as f64;
+            v.last_missing = missing.len();
+            v.paused = false;
             if times.len() > 1 {
                 let span = times
                     .back()
@@ -425,6 +537,9 @@ pub async fn run(
             }
         }
         round += 1;
+        publish(status_key.clone(), protocol::encode(&shared.status()))
+            .await
+            .map_err(zerr)?;
         if last_log.elapsed() >= Duration::from_secs(1) {
             last_log = Instant::now();
             let v = shared.view.lock().expect("view lock");
@@ -442,18 +557,20 @@ pub async fn run(
                 &PlantCheckpoint {
                     round,
                     plant: plant.clone(),
+                    reward_sum,
+                    reward_rounds,
                 },
             )?;
         }
         if opts.rounds.is_some_and(|limit| rounds_run >= limit) {
             shared.view.lock().expect("view lock").finished = true;
             info!(round, rounds_run, "plant finished its rounds");
-            return finish(&shared, &session, http, &ckpt_path, round, &plant).await;
+            return finish(&shared, &session, http, &ckpt_path, round, &plant, (reward_sum, reward_rounds)).await;
         }
         if !period.is_zero() {
             let next = round_started + period;
             tokio::select! {
-                () = &mut shutdown => return finish(&shared, &session, http, &ckpt_path, round, &plant).await,
+                () = &mut shutdown => return finish(&shared, &session, http, &ckpt_path, round, &plant, (reward_sum, reward_rounds)).await,
                 () = tokio::time::sleep_until(next.into()) => {}
             }
         }
@@ -498,6 +615,7 @@ async fn finish(
     ckpt_path: &std::path::Path,
     round: u64,
     plant: &Plant,
+    (reward_sum, reward_rounds): (f64, u64),
 ) -> Result<PlantView, PlantError> {
     checkpoint::save(
         ckpt_path,
@@ -506,6 +624,8 @@ async fn finish(
         &PlantCheckpoint {
             round,
             plant: plant.clone(),
+            reward_sum,
+            reward_rounds,
         },
     )?;
     if let Some(h) = http {

@@ -84,6 +84,9 @@ pub struct MixReport {
     pub missing: Vec<usize>,
     /// Received vectors not mixed: not an intended neighbour, wrong round or wrong size.
     pub ignored: usize,
+    /// `||wt_i - mean(wt_j : j in N_i(t) and i)||`: this agent's distance to its
+    /// neighbourhood before mixing (0 when it heard nobody).
+    pub disagreement: f64,
 }
 
 /// Why the agent refused an event.
@@ -435,6 +438,12 @@ impl Agent {
             .collect();
         let row = consensus::weights(self.model.cfg.weights, self.id, pending.degree, &heard);
         let me = self.id;
+        let mut mean = pending.wt.clone();
+        for r in &used {
+            mean += r.wt;
+        }
+        mean /= (used.len() + 1) as f64;
+        let disagreement = (&pending.wt - &mean).norm();
         self.w = consensus::mix(&row, |j| {
             if j == me {
                 &pending.wt
@@ -449,6 +458,7 @@ impl Agent {
             weights: row,
             missing,
             ignored,
+            disagreement,
         })
     }
 

@@ -228,7 +228,7 @@ pub fn run_learning(
     };
     let model = Model::new(cfg.clone()).expect("experiment configs are validated up front");
     let n = cfg.n;
-    let probe = model.point(Q_PROBE_STATE, &vec![Q_PROBE_ACTION; n], &vec![0.0; n]);
+    let probe = model.probe_point();
     let q_agents = match algorithm.scheme {
         Scheme::Networked => pick_agents(seed, n, spec.q_agents),
         Scheme::Centralized => Vec::new(),

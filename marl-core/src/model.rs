@@ -36,6 +36,17 @@ impl Model {
         }))
     }
 
+    /// The fixed probe point of the paper's Fig. 1b (`s*`, every `a*_j`, means 0), where
+    /// `probe.q(w)` is the Q estimate tracked by `replicate` and the dashboard.
+    pub fn probe_point(&self) -> CriticPoint {
+        let n = self.cfg.n;
+        self.point(
+            crate::experiment::Q_PROBE_STATE,
+            &vec![crate::experiment::Q_PROBE_ACTION; n],
+            &vec![0.0; n],
+        )
+    }
+
     /// The critic point at `(s, a, means)` for this run's preset.
     pub fn point(&self, s: f64, a: &[f64], means: &[f64]) -> CriticPoint {
         critic::point(&self.env, self.cfg.critic, self.cfg.sigma, s, a, means)

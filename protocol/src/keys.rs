@@ -11,6 +11,8 @@
 //! | `ready/agent/<i>` | agent i | liveliness token: it sees every other agent |
 //! | `state/<i>` | agent i (queryable) | its full state, JSON |
 //! | `telemetry/<i>` | agent i | [`crate::wire::TelemetryMsg`] after every round (for dashboards) |
+//! | `status/plant` | plant | [`crate::wire::PlantStatusMsg`] after every round (for dashboards) |
+//! | `control` | plant (queryable) | [`crate::wire::ControlRequest`] → [`crate::wire::ControlReply`]: pause / resume |
 //!
 //! The sender's id is in the key; decoders check it against the payload.
 
@@ -102,6 +104,18 @@ impl Keys {
     /// Every agent's telemetry.
     pub fn telemetries(&self) -> String {
         format!("{}/telemetry/*", self.prefix)
+    }
+    /// The plant's per-round status (round, state, averaged reward).
+    pub fn plant_status(&self) -> String {
+        format!("{}/status/plant", self.prefix)
+    }
+    /// The plant's control queryable (pause / resume).
+    pub fn control(&self) -> String {
+        format!("{}/control", self.prefix)
+    }
+    /// Every agent's state queryable.
+    pub fn states(&self) -> String {
+        format!("{}/state/*", self.prefix)
     }
     /// Agent i's state queryable.
     pub fn state(&self, i: usize) -> String {

@@ -6,13 +6,16 @@
 pub mod checkpoint;
 pub mod keys;
 pub mod net;
+pub mod view;
 pub mod wire;
 
 pub use keys::Keys;
-pub use net::{NetOptions, zenoh_config};
+pub use net::{NetOptions, SpecError, fetch_spec, zenoh_config};
+pub use view::{AgentView, Counters};
 pub use wire::{
-    ActionMsg, GossipMsg, PROTOCOL_VERSION, PlantMsg, Reject, RejectCounters, RewardMsg, RunSpec,
-    TelemetryMsg, Timing, Window, decode_action, decode_gossip, decode_plant, decode_reward,
-    encode,
+    ActionMsg, Command, ControlReply, ControlRequest, GossipMsg, PROTOCOL_VERSION, PlantMsg,
+    PlantStatusMsg, Reject, RejectCounters, RewardMsg, RunSpec, TelemetryMsg, Timing, Window,
+    decode_action, decode_control, decode_gossip, decode_plant, decode_plant_status,
+    decode_reward, decode_telemetry, encode,
 };
 pub use zenoh;

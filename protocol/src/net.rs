@@ -140,3 +140,60 @@ mod tests {
         assert!(zenoh_config(&bad).is_err());
     }
 }
+
+/// Why no run spec could be fetched.
+#[derive(Debug, Error)]
+pub enum SpecError {
+    /// Zenoh refused the query.
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+    /// A reply that is not a run spec of this protocol version.
+    #[error("run spec: {0}")]
+    Invalid(String),
+    /// Nobody answered in time.
+    #[error("no plant answered on {key} within {timeout:?}")]
+    Timeout {
+        /// The spec key asked.
+        key: String,
+        /// How long it was asked.
+        timeout: std::time::Duration,
+    },
+}
+
+/// Fetches the run spec from the plant's queryable, retrying until `timeout`.
+pub async fn fetch_spec(
+    session: &zenoh::Session,
+    keys: &crate::Keys,
+    timeout: std::time::Duration,
+) -> Result<crate::RunSpec, SpecError> {
+    use std::time::{Duration, Instant};
+    let started = Instant::now();
+    loop {
+        let replies = session
+            .get(keys.spec())
+            .timeout(Duration::from_millis(500))
+            .await
+            .map_err(|e| SpecError::Zenoh(e.to_string()))?;
+        while let Ok(reply) = replies.recv_async().await {
+            if let Ok(sample) = reply.result() {
+                let spec: crate::RunSpec = serde_json::from_slice(&sample.payload().to_bytes())
+                    .map_err(|e| SpecError::Invalid(format!("undecodable: {e}")))?;
+                if spec.v != crate::PROTOCOL_VERSION {
+                    return Err(SpecError::Invalid(format!(
+                        "protocol version {} (this build speaks {})",
+                        spec.v,
+                        crate::PROTOCOL_VERSION
+                    )));
+                }
+                return Ok(spec);
+            }
+        }
+        if started.elapsed() > timeout {
+            return Err(SpecError::Timeout {
+                key: keys.spec(),
+                timeout,
+            });
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}

@@ -165,6 +165,72 @@ pub struct TelemetryMsg {
     pub neighbours: Vec<usize>,
     /// Intended neighbours that missed the gossip deadline.
     pub missing: Vec<usize>,
+    /// `||wt_i - mean of wt_j over N_i(t) and i||` before this round's mix.
+    pub disagreement: f64,
+    /// `Q(s*, a*; w_i)` at the fixed probe point of the paper's Fig. 1b.
+    pub q_probe: f64,
+    /// Time from observation to action this round, seconds.
+    pub round_seconds: f64,
+}
+
+/// What the plant reports after each round: small, for dashboards and tools.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlantStatusMsg {
+    /// Protocol version.
+    pub v: u32,
+    /// The next round to be collected (rounds applied so far in the run).
+    pub round: u64,
+    /// State `s` after the last round.
+    pub s: f64,
+    /// Globally averaged reward `1/N sum_i r^i` of the last round.
+    pub reward: f64,
+    /// Averaged reward over the last 100 rounds.
+    pub reward_window: f64,
+    /// Averaged reward over every round of the run (kept across plant restarts).
+    pub reward_running: f64,
+    /// Rounds per second over the last 100 rounds.
+    pub rounds_per_second: f64,
+    /// Actions missing at the deadline in the last round.
+    pub missing: usize,
+    /// Agents whose liveliness the plant sees.
+    pub alive: Vec<usize>,
+    /// Whether the run is paused.
+    pub paused: bool,
+}
+
+/// A command for the plant's `control` queryable.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Command {
+    /// Hold the run before the next round.
+    Pause,
+    /// Continue a paused run.
+    Resume,
+    /// Only report the state.
+    Status,
+}
+
+/// Request to the plant's `control` queryable.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControlRequest {
+    /// Protocol version.
+    pub v: u32,
+    /// What to do.
+    pub command: Command,
+}
+
+/// The plant's answer to a [`ControlRequest`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControlReply {
+    /// Protocol version.
+    pub v: u32,
+    /// Whether the run is paused now.
+    pub paused: bool,
+    /// The next round to be collected.
+    pub round: u64,
 }
 
 /// Why a message was refused.
@@ -389,6 +455,44 @@ pub fn decode_plant(bytes: &[u8], n: usize) -> Result<PlantMsg, Reject> {
             finite(actions.iter().chain(means).chain([s, s_next]).copied())?;
         }
     }
+    Ok(msg)
+}
+
+/// Decodes telemetry received on key `telemetry/<key_agent>` in a run with `n` agents.
+pub fn decode_telemetry(bytes: &[u8], key_agent: usize, n: usize) -> Result<TelemetryMsg, Reject> {
+    let msg: TelemetryMsg = parse(bytes, 1024 + 16 * n)?;
+    version(msg.v)?;
+    if msg.agent != key_agent || key_agent >= n {
+        return Err(Reject::Sender);
+    }
+    if msg.degree >= n || msg.neighbours.iter().chain(&msg.missing).any(|&j| j >= n) {
+        return Err(Reject::Dimension);
+    }
+    finite([msg.mu, msg.td_error, msg.disagreement, msg.q_probe, msg.round_seconds])?;
+    Ok(msg)
+}
+
+/// Decodes the plant's status in a run with `n` agents.
+pub fn decode_plant_status(bytes: &[u8], n: usize) -> Result<PlantStatusMsg, Reject> {
+    let msg: PlantStatusMsg = parse(bytes, 1024 + 8 * n)?;
+    version(msg.v)?;
+    if msg.missing > n || msg.alive.iter().any(|&j| j >= n) {
+        return Err(Reject::Dimension);
+    }
+    finite([
+        msg.s,
+        msg.reward,
+        msg.reward_window,
+        msg.reward_running,
+        msg.rounds_per_second,
+    ])?;
+    Ok(msg)
+}
+
+/// Decodes a control request.
+pub fn decode_control(bytes: &[u8]) -> Result<ControlRequest, Reject> {
+    let msg: ControlRequest = parse(bytes, 256)?;
+    version(msg.v)?;
     Ok(msg)
 }
 

@@ -1,0 +1,488 @@
+//! The dashboard's live picture of a run, fed by the zenoh callbacks (telemetry, plant
+//! status, liveliness, state polls) and read by the HTTP handlers. No I/O here: tests
+//! feed it messages directly.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use marl_core::Model;
+use marl_core::nalgebra::DVector;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
+use protocol::{AgentView, PlantStatusMsg, RejectCounters, RunSpec, TelemetryMsg};
+use serde::Serialize;
+use utoipa::ToSchema;
+
+use crate::db::{History, Sample};
+
+/// Agents whose Q estimates are tracked (the paper's Fig. 1b shows 5).
+pub const TRACKED_AGENTS: usize = 5;
+/// A polled state older than this is not used for the network disagreement.
+const FRESH_STATE: Duration = Duration::from_secs(3);
+
+type RoundHistogram = Family<Vec<(String, String)>, Histogram, fn() -> Histogram>;
+
+fn round_histogram() -> Histogram {
+    Histogram::new(exponential_buckets(0.0002, 2.0, 14))
+}
+
+/// Everything the dashboard knows, behind one lock.
+#[derive(Default)]
+struct Live {
+    plant: Option<(PlantStatusMsg, Instant)>,
+    plant_alive: bool,
+    alive: BTreeSet<usize>,
+    telemetry: BTreeMap<usize, (TelemetryMsg, Instant)>,
+    views: BTreeMap<usize, (AgentView, Instant)>,
+    /// `(rms, max, round)` of the last state poll.
+    network_disagreement: Option<(f64, f64, u64)>,
+    telemetry_received: u64,
+    /// Round of the plant status last written to the history.
+    last_sampled_round: Option<u64>,
+    /// Poll counter at the last sample (a new poll adds a disagreement point).
+    last_sampled_poll: u64,
+    polls: u64,
+}
+
+/// The shared state of one dashboard.
+pub struct Hub {
+    /// The run's spec, from the plant.
+    pub spec: RunSpec,
+    pub(crate) model: Arc<Model>,
+    live: Mutex<Live>,
+    pub(crate) history: Option<History>,
+    pub(crate) token: Option<String>,
+    pub(crate) session: Option<protocol::zenoh::Session>,
+    pub(crate) keys: protocol::Keys,
+    pub(crate) state_timeout: Duration,
+    pub(crate) rejects: RejectCounters,
+    pub(crate) round_seconds: RoundHistogram,
+    started: Instant,
+}
+
+/// `GET /api/v1/run`.
+#[derive(Clone, Debug, Serialize, ToSchema)]
+pub struct RunStatus {
+    /// Run id.
+    pub run: String,
+    /// The run spec served by the plant (N, presets, topology, seed, timing).
+    #[schema(value_type = Object)]
+    pub spec: serde_json::Value,
+    /// Agents in the run.
+    pub n: usize,
+    /// The next round the plant collects (rounds applied so far); none before round 0.
+    pub round: Option<u64>,
+    /// Rounds per second over the last 100 rounds.
+    pub rounds_per_second: f64,
+    /// State s.
+    pub s: Option<f64>,
+    /// Globally averaged reward `1/N sum_i r^i`: last round, last 100 rounds, whole run.
+    pub reward: RewardSummary,
+    /// Agents whose liveliness token the dashboard sees.
+    pub agents_alive: usize,
+    /// Agents the run expects.
+    pub agents_expected: usize,
+    /// Whether the plant's liveliness token is seen.
+    pub plant_alive: bool,
+    /// Whether the run is paused.
+    pub paused: bool,
+    /// Network disagreement `sqrt(1/N sum_i ||w_i - mean w||^2)` at the last state poll.
+    pub disagreement: Option<f64>,
+    /// Seconds since the last plant status.
+    pub plant_status_age_s: Option<f64>,
+    /// Seconds since this dashboard started.
+    pub uptime_s: f64,
+}
+
+/// The globally averaged reward.
+#[derive(Clone, Debug, Default, Serialize, ToSchema)]
+pub struct RewardSummary {
+    /// Last round.
+    pub last: Option<f64>,
+    /// Mean over the last 100 rounds.
+    pub window: Option<f64>,
+    /// Mean over every round of the run.
+    pub running: Option<f64>,
+}
+
+/// One row of `GET /api/v1/agents`.
+#[derive(Clone, Debug, Serialize, ToSchema)]
+pub struct AgentRow {
+    /// Agent id.
+    pub id: usize,
+    /// Whether its liveliness token is seen.
+    pub alive: bool,
+    /// Seconds since its last telemetry (none: never heard).
+    pub last_seen_s: Option<f64>,
+    /// Last round whose action it sent.
+    pub round: Option<u64>,
+    /// Learning steps done.
+    pub steps: Option<u64>,
+    /// Intended degree last round.
+    pub degree: Option<usize>,
+    /// `N_i(t)`: neighbours heard and mixed last round.
+    pub neighbours: Vec<usize>,
+    /// Intended neighbours not heard last round.
+    pub missing: Vec<usize>,
+    /// Average-reward estimate.
+    pub mu: Option<f64>,
+    /// Last TD error.
+    pub td_error: Option<f64>,
+    /// Distance of its critic to its neighbourhood mean before the last mix.
+    pub disagreement: Option<f64>,
+    /// `Q(s*, a*)` of its critic (Fig. 1b probe point).
+    pub q_probe: Option<f64>,
+    /// Gossip messages sent (last state poll).
+    pub gossip_sent: Option<u64>,
+    /// Gossip messages accepted (last state poll).
+    pub gossip_received: Option<u64>,
+    /// Messages rejected, by reason (last state poll).
+    pub rejected: BTreeMap<String, u64>,
+    /// Round of its last checkpoint (last state poll).
+    pub checkpoint_round: Option<u64>,
+    /// Seconds since the last state poll answered.
+    pub state_age_s: Option<f64>,
+}
+
+/// An edge of `GET /api/v1/topology`.
+#[derive(Clone, Debug, PartialEq, Serialize, ToSchema)]
+pub struct Edge {
+    /// Lower id.
+    pub a: usize,
+    /// Higher id.
+    pub b: usize,
+    /// `a` mixed `b`'s critic last round.
+    pub a_heard_b: bool,
+    /// `b` mixed `a`'s critic last round.
+    pub b_heard_a: bool,
+    /// `live` (both heard), `partial` (one way) or `cut` (intended, neither heard).
+    pub state: String,
+}
+
+/// `GET /api/v1/topology`.
+#[derive(Clone, Debug, Serialize, ToSchema)]
+pub struct TopologyView {
+    /// Agent ids.
+    pub nodes: Vec<usize>,
+    /// Agents alive.
+    pub alive: Vec<usize>,
+    /// The communication graph as the agents used it last round (from their telemetry):
+    /// every intended edge, with what was heard on it.
+    pub edges: Vec<Edge>,
+    /// Round of the intended graph below.
+    pub intended_round: Option<u64>,
+    /// The intended graph of that round (from the run's topology schedule).
+    pub intended: Vec<[usize; 2]>,
+}
+
+impl Hub {
+    /// A hub for `spec` (no zenoh session: handlers that need one answer 503).
+    pub fn new(spec: RunSpec, history: Option<History>, token: Option<String>) -> Arc<Self> {
+        Self::build(spec, history, token, None, Duration::from_secs(1))
+            .expect("spec validated by the caller")
+    }
+
+    pub(crate) fn build(
+        spec: RunSpec,
+        history: Option<History>,
+        token: Option<String>,
+        session: Option<protocol::zenoh::Session>,
+        state_timeout: Duration,
+    ) -> Result<Arc<Self>, String> {
+        let model = Model::new(spec.config.clone()).map_err(|e| e.to_string())?;
+        let keys = protocol::Keys::new(&spec.run).map_err(|e| e.to_string())?;
+        Ok(Arc::new(Self {
+            spec,
+            model,
+            live: Mutex::new(Live::default()),
+            history,
+            token: token.filter(|t| !t.is_empty()),
+            session,
+            keys,
+            state_timeout,
+            rejects: RejectCounters::default(),
+            round_seconds: Family::new_with_constructor(round_histogram as fn() -> Histogram),
+            started: Instant::now(),
+        }))
+    }
+
+    /// Agents in the run.
+    pub fn n(&self) -> usize {
+        self.model.cfg.n
+    }
+
+    /// Agents whose Q estimate is tracked.
+    pub fn tracked(&self) -> Vec<usize> {
+        (0..self.n().min(TRACKED_AGENTS)).collect()
+    }
+
+    fn live(&self) -> std::sync::MutexGuard<'_, Live> {
+        self.live.lock().expect("hub lock")
+    }
+
+    /// A decoded telemetry message.
+    pub fn on_telemetry(&self, msg: TelemetryMsg) {
+        self.round_seconds
+            .get_or_create(&vec![("agent".to_owned(), msg.agent.to_string())])
+            .observe(msg.round_seconds);
+        let mut l = self.live();
+        l.telemetry_received += 1;
+        // Zenoh keeps one publisher's order: the last message is the newest (after a
+        // plant restart rounds may go back, and that is the truth too).
+        l.telemetry.insert(msg.agent, (msg, Instant::now()));
+    }
+
+    /// A decoded plant status.
+    pub fn on_plant_status(&self, msg: PlantStatusMsg) {
+        self.live().plant = Some((msg, Instant::now()));
+    }
+
+    /// Liveliness of agent `i` changed.
+    pub fn on_agent_alive(&self, i: usize, alive: bool) {
+        let mut l = self.live();
+        if alive {
+            l.alive.insert(i);
+        } else {
+            l.alive.remove(&i);
+        }
+    }
+
+    /// Liveliness of the plant changed.
+    pub fn on_plant_alive(&self, alive: bool) {
+        self.live().plant_alive = alive;
+    }
+
+    /// The answers of one state poll; computes the network disagreement over the fresh
+    /// states of live agents.
+    pub fn on_poll(&self, views: Vec<AgentView>) {
+        let now = Instant::now();
+        let k = self.model.k;
+        let mut l = self.live();
+        for v in views {
+            let sane = v.id < self.n()
+                && v.w.len() == k
+                && v.w.iter().chain(&v.theta).all(|x| x.is_finite());
+            if sane {
+                l.views.insert(v.id, (v, now));
+            } else {
+                self.rejects.count(protocol::Reject::Dimension);
+            }
+        }
+        let fresh: Vec<(DVector<f64>, u64)> = l
+            .views
+            .values()
+            .filter(|(v, at)| now.duration_since(*at) < FRESH_STATE && l.alive.contains(&v.id))
+            .map(|(v, _)| (DVector::from_column_slice(&v.w), v.round))
+            .collect();
+        if !fresh.is_empty() {
+            let ws: Vec<&DVector<f64>> = fresh.iter().map(|(w, _)| w).collect();
+            let (rms, max) = marl_core::consensus::disagreement(&ws);
+            let round = fresh.iter().map(|(_, r)| *r).max().unwrap_or(0);
+            l.network_disagreement = Some((rms, max, round));
+        }
+        l.polls += 1;
+    }
+
+    /// `GET /run`.
+    pub fn run_status(&self) -> RunStatus {
+        let l = self.live();
+        let plant = l.plant.as_ref();
+        RunStatus {
+            run: self.spec.run.clone(),
+            spec: serde_json::to_value(&self.spec).expect("spec serialises"),
+            n: self.n(),
+            round: plant.map(|(p, _)| p.round),
+            rounds_per_second: plant.map_or(0.0, |(p, _)| p.rounds_per_second),
+            s: plant.map(|(p, _)| p.s),
+            reward: RewardSummary {
+                last: plant.map(|(p, _)| p.reward),
+                window: plant.map(|(p, _)| p.reward_window),
+                running: plant.map(|(p, _)| p.reward_running),
+            },
+            agents_alive: l.alive.len(),
+            agents_expected: self.n(),
+            plant_alive: l.plant_alive,
+            paused: plant.is_some_and(|(p, _)| p.paused),
+            disagreement: l.network_disagreement.map(|d| d.0),
+            plant_status_age_s: plant.map(|(_, at)| at.elapsed().as_secs_f64()),
+            uptime_s: self.started.elapsed().as_secs_f64(),
+        }
+    }
+
+    /// `GET /agents`.
+    pub fn agents(&self) -> Vec<AgentRow> {
+        let l = self.live();
+        (0..self.n())
+            .map(|i| {
+                let t = l.telemetry.get(&i);
+                let v = l.views.get(&i);
+                AgentRow {
+                    id: i,
+                    alive: l.alive.contains(&i),
+                    last_seen_s: t.map(|(_, at)| at.elapsed().as_secs_f64()),
+                    round: t.map(|(m, _)| m.round),
+                    steps: t.map(|(m, _)| m.steps),
+                    degree: t.map(|(m, _)| m.degree),
+                    neighbours: t.map(|(m, _)| m.neighbours.clone()).unwrap_or_default(),
+                    missing: t.map(|(m, _)| m.missing.clone()).unwrap_or_default(),
+                    mu: t.map(|(m, _)| m.mu),
+                    td_error: t.map(|(m, _)| m.td_error),
+                    disagreement: t.map(|(m, _)| m.disagreement),
+                    q_probe: t.map(|(m, _)| m.q_probe),
+                    gossip_sent: v.map(|(s, _)| s.counters.gossip_sent),
+                    gossip_received: v.map(|(s, _)| s.counters.gossip_received),
+                    rejected: v.map(|(s, _)| s.counters.rejected.clone()).unwrap_or_default(),
+                    checkpoint_round: v.and_then(|(s, _)| s.checkpoint_round),
+                    state_age_s: v.map(|(_, at)| at.elapsed().as_secs_f64()),
+                }
+            })
+            .collect()
+    }
+
+    /// `GET /topology`.
+    pub fn topology(&self) -> TopologyView {
+        let l = self.live();
+        let mut edges: BTreeMap<(usize, usize), (bool, bool)> = BTreeMap::new();
+        for (i, (m, _)) in &l.telemetry {
+            for &j in m.neighbours.iter().chain(&m.missing) {
+                if j == *i {
+                    continue;
+                }
+                let heard = m.neighbours.contains(&j);
+                let key = ((*i).min(j), (*i).max(j));
+                let e = edges.entry(key).or_default();
+                if *i < j {
+                    e.0 |= heard;
+                } else {
+                    e.1 |= heard;
+                }
+            }
+        }
+        let edges = edges
+            .into_iter()
+            .map(|((a, b), (ab, ba))| Edge {
+                a,
+                b,
+                a_heard_b: ab,
+                b_heard_a: ba,
+                state: match (ab, ba) {
+                    (true, true) => "live",
+                    (false, false) => "cut",
+                    _ => "partial",
+                }
+                .to_owned(),
+            })
+            .collect();
+        // The agents mixed round (telemetry round - 1); the plant's round is one ahead.
+        let intended_round = l.plant.as_ref().map(|(p, _)| p.round.saturating_sub(1));
+        let intended = intended_round
+            .map(|r| {
+                self.model
+                    .topology
+                    .graph(r)
+                    .edges()
+                    .into_iter()
+                    .map(|(a, b)| [a, b])
+                    .collect()
+            })
+            .unwrap_or_default();
+        TopologyView {
+            nodes: (0..self.n()).collect(),
+            alive: l.alive.iter().copied().collect(),
+            edges,
+            intended_round,
+            intended,
+        }
+    }
+
+    /// The history samples due now: one per series when the plant advanced since the
+    /// last call (nothing while paused or before round 0).
+    pub fn take_samples(&self) -> Vec<Sample> {
+        let mut l = self.live();
+        let Some((p, _)) = l.plant.clone() else {
+            return Vec::new();
+        };
+        if l.last_sampled_round.is_some_and(|r| r >= p.round) {
+            return Vec::new();
+        }
+        l.last_sampled_round = Some(p.round);
+        let at = |series: &str, value: f64| Sample {
+            series: series.to_owned(),
+            round: p.round,
+            value,
+        };
+        let mut out = vec![
+            at("reward_window", p.reward_window),
+            at("reward_running", p.reward_running),
+            at("rounds_per_second", p.rounds_per_second),
+        ];
+        for i in self.tracked() {
+            if let Some((m, _)) = l.telemetry.get(&i) {
+                out.push(at(&format!("q/{i}"), m.q_probe));
+            }
+        }
+        let local: Vec<f64> = l.telemetry.values().map(|(m, _)| m.disagreement).collect();
+        if !local.is_empty() {
+            out.push(at(
+                "disagreement_local",
+                local.iter().sum::<f64>() / local.len() as f64,
+            ));
+        }
+        if l.polls > l.last_sampled_poll
+            && let Some((rms, _, _)) = l.network_disagreement
+        {
+            out.push(at("disagreement", rms));
+        }
+        l.last_sampled_poll = l.polls;
+        out
+    }
+
+    /// Snapshot for the metrics: telemetry, polled views, alive set.
+    pub(crate) fn metrics_snapshot(&self) -> MetricsSnapshot {
+        let l = self.live();
+        MetricsSnapshot {
+            telemetry: l.telemetry.values().map(|(m, _)| m.clone()).collect(),
+            views: l.views.values().map(|(v, _)| v.clone()).collect(),
+            alive: l.alive.clone(),
+            telemetry_received: l.telemetry_received,
+            network_disagreement: l.network_disagreement,
+        }
+    }
+}
+
+/// What `/metrics` renders, copied out of the lock.
+pub(crate) struct MetricsSnapshot {
+    pub telemetry: Vec<TelemetryMsg>,
+    pub views: Vec<AgentView>,
+    pub alive: BTreeSet<usize>,
+    pub telemetry_received: u64,
+    pub network_disagreement: Option<(f64, f64, u64)>,
+}
+
+/// The history series the dashboard records, with their units.
+pub fn series_catalogue(tracked: &[usize]) -> Vec<(String, &'static str)> {
+    let mut out = vec![
+        (
+            "reward_window".to_owned(),
+            "globally averaged reward, mean of the last 100 rounds",
+        ),
+        (
+            "reward_running".to_owned(),
+            "globally averaged reward, mean since round 0",
+        ),
+        (
+            "disagreement".to_owned(),
+            "network disagreement sqrt(1/N sum ||w_i - mean w||^2)",
+        ),
+        (
+            "disagreement_local".to_owned(),
+            "mean over agents of ||w_i - neighbourhood mean||",
+        ),
+        ("rounds_per_second".to_owned(), "rounds per second"),
+    ];
+    for i in tracked {
+        out.push((format!("q/{i}"), "Q(s*, a*) of the agent's critic"));
+    }
+    out
+}
