@@ -209,7 +209,11 @@ pub struct DashboardArgs {
     #[arg(long, default_value = DEFAULT_DASHBOARD, env = "NETMARL_DASHBOARD_ADDR")]
     http: SocketAddr,
     /// History database (SQLite); curves survive a restart.
-    #[arg(long, default_value = "netmarl-data/dashboard.sqlite", env = "NETMARL_DASHBOARD_DB")]
+    #[arg(
+        long,
+        default_value = "netmarl-data/dashboard.sqlite",
+        env = "NETMARL_DASHBOARD_DB"
+    )]
     db: PathBuf,
     /// Keep no history (no database file).
     #[arg(long)]

@@ -4,167 +4,17 @@
 //! Every wait is bounded; no assertion is on speed. The link-cut test needs root and
 //! iptables (CI runs as root); set NETMARL_SKIP_IPTABLES=1 to skip only that test.
 
-use std::io::{Read, Write};
-use std::net::{SocketAddr, TcpStream};
+use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use marl_core::config::{CriticPreset, RunConfig, TopologySpec, WeightRule};
 use marl_core::{Model, NetworkedSim};
 use serde_json::Value;
 
-const EXE: &str = env!("CARGO_BIN_EXE_netmarl");
-
-/// A free block of `count` TCP ports on every address in `ips` (checked by binding).
-fn free_ports(ips: &[[u8; 4]], count: u16) -> u16 {
-    static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
-    let offset = (std::process::id() * 211) % 30_000;
-    loop {
-        let k = NEXT.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-        assert!(k < 500, "no free port block");
-        let base = (20_000 + (offset + k * 97) % 40_000) as u16;
-        let all_free = (0..count).all(|p| {
-            ips.iter()
-                .all(|ip| std::net::TcpListener::bind(SocketAddr::from((*ip, base + p))).is_ok())
-        });
-        if all_free {
-            return base;
-        }
-    }
-}
-
-fn http_get(addr: SocketAddr, path: &str) -> Option<String> {
-    let mut s = TcpStream::connect_timeout(&addr, Duration::from_millis(500)).ok()?;
-    s.set_read_timeout(Some(Duration::from_secs(2))).ok()?;
-    write!(s, "GET {path} HTTP/1.0\r\nHost: x\r\n\r\n").ok()?;
-    let mut buf = String::new();
-    s.read_to_string(&mut buf).ok()?;
-    let (head, body) = buf.split_once("\r\n\r\n")?;
-    let status = head.split_whitespace().nth(1)?;
-    (status == "200").then(|| body.to_owned())
-}
-
-fn state(addr: SocketAddr) -> Option<Value> {
-    serde_json::from_str(&http_get(addr, "/state")?).ok()
-}
-
-fn wait_for<T>(what: &str, timeout: Duration, mut f: impl FnMut() -> Option<T>) -> T {
-    let started = Instant::now();
-    loop {
-        if let Some(v) = f() {
-            return v;
-        }
-        assert!(
-            started.elapsed() < timeout,
-            "timed out after {timeout:?} waiting for {what}"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
-/// One role process that can be killed and started again with the same arguments.
-struct Proc {
-    args: Vec<String>,
-    child: Option<Child>,
-    log: PathBuf,
-    out: PathBuf,
-}
-
-impl Proc {
-    fn start(args: Vec<String>, log: PathBuf) -> Self {
-        let out = log.with_extension("out");
-        let mut p = Self {
-            args,
-            child: None,
-            log,
-            out,
-        };
-        p.spawn();
-        p
-    }
-    fn spawn(&mut self) {
-        let log = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&self.log)
-            .unwrap();
-        let out = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&self.out)
-            .unwrap();
-        let child = Command::new(EXE)
-            .args(&self.args)
-            .env("RUST_LOG", "info,zenoh=warn")
-            .stdout(out)
-            .stderr(log)
-            .spawn()
-            .unwrap();
-        self.child = Some(child);
-    }
-    fn kill9(&mut self) {
-        if let Some(mut c) = self.child.take() {
-            c.kill().unwrap();
-            c.wait().unwrap();
-        }
-    }
-    fn terminate(&mut self) -> Option<std::process::ExitStatus> {
-        let mut c = self.child.take()?;
-        Command::new("kill")
-            .args(["-TERM", &c.id().to_string()])
-            .status()
-            .unwrap();
-        let started = Instant::now();
-        loop {
-            if let Some(s) = c.try_wait().unwrap() {
-                return Some(s);
-            }
-            if started.elapsed() > Duration::from_secs(20) {
-                c.kill().ok();
-                return c.wait().ok();
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
-    /// Waits for the process to exit and returns the last JSON line it printed.
-    fn finish(&mut self, timeout: Duration) -> Value {
-        let mut c = self.child.take().expect("running");
-        let started = Instant::now();
-        let status = loop {
-            if let Some(s) = c.try_wait().unwrap() {
-                break s;
-            }
-            assert!(
-                started.elapsed() < timeout,
-                "{:?} did not finish within {timeout:?}",
-                self.args.first()
-            );
-            std::thread::sleep(Duration::from_millis(50));
-        };
-        assert!(
-            status.success(),
-            "{:?} exited with {status}",
-            self.args.first()
-        );
-        let text = std::fs::read_to_string(&self.out).unwrap();
-        serde_json::from_str(text.lines().last().expect("a final line")).unwrap()
-    }
-    fn alive(&mut self) -> bool {
-        self.child
-            .as_mut()
-            .is_some_and(|c| c.try_wait().unwrap().is_none())
-    }
-}
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        if let Some(mut c) = self.child.take() {
-            c.kill().ok();
-            c.wait().ok();
-        }
-    }
-}
+mod common;
+use common::{Proc, free_ports, http_get, state, wait_for};
 
 struct Cluster {
     _dir: tempfile::TempDir,

@@ -21,11 +21,11 @@ use marl_core::{Agent, AgentError, AgentSnapshot, Model, Observation, Received};
 use protocol::checkpoint::{self, Loaded};
 use protocol::wire::{self, Window};
 use protocol::zenoh::{self, Wait};
-pub use protocol::{AgentView, Counters};
 use protocol::{
     ActionMsg, GossipMsg, Keys, NetOptions, PROTOCOL_VERSION, PlantMsg, Reject, RejectCounters,
     RunSpec,
 };
+pub use protocol::{AgentView, Counters};
 use thiserror::Error;
 use tokio::sync::{Notify, mpsc};
 use tracing::{info, warn};

@@ -100,7 +100,10 @@ pub fn router(hub: Arc<Hub>) -> axum::Router {
         .routes(routes!(openapi_json))
         .with_state(hub)
         .split_for_parts();
-    let doc = Arc::new(api.to_pretty_json().expect("the OpenAPI document serialises"));
+    let doc = Arc::new(
+        api.to_pretty_json()
+            .expect("the OpenAPI document serialises"),
+    );
     router
         .layer(axum::Extension(doc))
         .layer(RequestBodyLimitLayer::new(BODY_LIMIT))
@@ -183,16 +186,12 @@ async fn get_agents(State(hub): Hs) -> Json<Vec<AgentRow>> {
 )]
 async fn get_agent(State(hub): Hs, Path(id): Path<String>) -> Result<Json<AgentView>, ApiError> {
     let n = hub.n();
-    let i = id
-        .parse::<usize>()
-        .ok()
-        .filter(|i| *i < n)
-        .ok_or_else(|| {
-            ApiError::new(
-                StatusCode::NOT_FOUND,
-                format!("no agent {id:?} in this run (ids 0..{})", n - 1),
-            )
-        })?;
+    let i = id.parse::<usize>().ok().filter(|i| *i < n).ok_or_else(|| {
+        ApiError::new(
+            StatusCode::NOT_FOUND,
+            format!("no agent {id:?} in this run (ids 0..{})", n - 1),
+        )
+    })?;
     let Some(session) = &hub.session else {
         return Err(ApiError::new(
             StatusCode::SERVICE_UNAVAILABLE,
@@ -319,9 +318,8 @@ async fn get_history(
                 "this dashboard keeps no history (started without a database)",
             ));
         };
-        let db_err = |e: crate::db::DbError| {
-            ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string())
-        };
+        let db_err =
+            |e: crate::db::DbError| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string());
         let mut out = Vec::new();
         for (name, unit) in wanted {
             let span = db.span(&name).map_err(db_err)?;

@@ -207,6 +207,11 @@ impl Hub {
         }))
     }
 
+    /// The history database, if any.
+    pub fn history(&self) -> Option<&History> {
+        self.history.as_ref()
+    }
+
     /// Agents in the run.
     pub fn n(&self) -> usize {
         self.model.cfg.n
@@ -332,7 +337,9 @@ impl Hub {
                     q_probe: t.map(|(m, _)| m.q_probe),
                     gossip_sent: v.map(|(s, _)| s.counters.gossip_sent),
                     gossip_received: v.map(|(s, _)| s.counters.gossip_received),
-                    rejected: v.map(|(s, _)| s.counters.rejected.clone()).unwrap_or_default(),
+                    rejected: v
+                        .map(|(s, _)| s.counters.rejected.clone())
+                        .unwrap_or_default(),
                     checkpoint_round: v.and_then(|(s, _)| s.checkpoint_round),
                     state_age_s: v.map(|(_, at)| at.elapsed().as_secs_f64()),
                 }

@@ -131,9 +131,11 @@ pub async fn run(
     let history = match &opts.db {
         Some(path) => {
             if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-                std::fs::create_dir_all(dir).map_err(|e| db::DbError::from(
-                    rusqlite::Error::InvalidPath(format!("{}: {e}", dir.display()).into()),
-                ))?;
+                std::fs::create_dir_all(dir).map_err(|e| {
+                    db::DbError::from(rusqlite::Error::InvalidPath(
+                        format!("{}: {e}", dir.display()).into(),
+                    ))
+                })?;
             }
             Some(db::History::open(path, &opts.run, opts.retention)?)
         }
@@ -207,14 +209,14 @@ async fn subscribe(
     handles.push(
         session
             .declare_subscriber(keys.plant_status())
-            .callback(
-                move |sample| match wire::decode_plant_status(&sample.payload().to_bytes(), n) {
+            .callback(move |sample| {
+                match wire::decode_plant_status(&sample.payload().to_bytes(), n) {
                     Ok(m) => h.on_plant_status(m),
                     Err(r) => {
                         h.rejects.count(r);
                     }
-                },
-            )
+                }
+            })
             .await
             .map_err(zerr)?,
     );
@@ -229,10 +231,7 @@ async fn subscribe(
                     .parse_agent("alive/agent", sample.key_expr().as_str())
                     .filter(|i| *i < n)
                 {
-                    h.on_agent_alive(
-                        i,
-                        sample.kind() == protocol::zenoh::sample::SampleKind::Put,
-                    );
+                    h.on_agent_alive(i, sample.kind() == protocol::zenoh::sample::SampleKind::Put);
                 }
             })
             .await
@@ -294,10 +293,8 @@ async fn write_samples(hub: &Arc<Hub>) {
         return;
     }
     let h = hub.clone();
-    let written = tokio::task::spawn_blocking(move || {
-        h.history.as_ref().map(|db| db.insert(&samples))
-    })
-    .await;
+    let written =
+        tokio::task::spawn_blocking(move || h.history.as_ref().map(|db| db.insert(&samples))).await;
     if let Ok(Some(Err(e))) = written {
         warn!("history write failed: {e}");
     }

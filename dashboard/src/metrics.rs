@@ -83,7 +83,11 @@ pub fn render(hub: &Hub) -> Result<String, std::fmt::Error> {
             .get_or_create(&agent(i))
             .set(f64::from(u8::from(snap.alive.contains(&i))));
     }
-    reg.register("netmarl_agent_alive", "1 while the agent's liveliness token is seen", alive);
+    reg.register(
+        "netmarl_agent_alive",
+        "1 while the agent's liveliness token is seen",
+        alive,
+    );
     let round = FGauge::default();
     let degree = FGauge::default();
     let heard = FGauge::default();
@@ -101,7 +105,11 @@ pub fn render(hub: &Hub) -> Result<String, std::fmt::Error> {
         q.get_or_create(&l).set(t.q_probe);
         steps.get_or_create(&l).inc_by(t.steps);
     }
-    reg.register("netmarl_agent_round", "Last round whose action the agent sent", round);
+    reg.register(
+        "netmarl_agent_round",
+        "Last round whose action the agent sent",
+        round,
+    );
     reg.register("netmarl_agent_degree", "Intended degree last round", degree);
     reg.register(
         "netmarl_agent_neighbours_heard",
@@ -114,7 +122,11 @@ pub fn render(hub: &Hub) -> Result<String, std::fmt::Error> {
         disagreement,
     );
     reg.register("netmarl_agent_mu", "Average-reward estimate", mu);
-    reg.register("netmarl_agent_q_probe", "Q(s*, a*) of the agent's critic", q);
+    reg.register(
+        "netmarl_agent_q_probe",
+        "Q(s*, a*) of the agent's critic",
+        q,
+    );
     reg.register("netmarl_agent_learning_steps", "Learning steps done", steps);
 
     let rounds = FCounter::default();
@@ -126,10 +138,19 @@ pub fn render(hub: &Hub) -> Result<String, std::fmt::Error> {
         let l = agent(v.id);
         rounds.get_or_create(&l).inc_by(v.counters.rounds);
         sent.get_or_create(&l).inc_by(v.counters.gossip_sent);
-        received.get_or_create(&l).inc_by(v.counters.gossip_received);
-        timeouts.get_or_create(&l).inc_by(v.counters.gossip_timeouts);
+        received
+            .get_or_create(&l)
+            .inc_by(v.counters.gossip_received);
+        timeouts
+            .get_or_create(&l)
+            .inc_by(v.counters.gossip_timeouts);
         for reason in protocol::Reject::ALL {
-            let c = v.counters.rejected.get(reason.as_str()).copied().unwrap_or(0);
+            let c = v
+                .counters
+                .rejected
+                .get(reason.as_str())
+                .copied()
+                .unwrap_or(0);
             let mut lr = l.clone();
             lr.push(("reason".to_owned(), reason.as_str().to_owned()));
             rejected.get_or_create(&lr).inc_by(c);

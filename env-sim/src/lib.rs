@@ -332,7 +332,10 @@ pub async fn run(
     let _control_q = session
         .declare_queryable(control_key)
         .callback(move |q| {
-            let bytes = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+            let bytes = q
+                .payload()
+                .map(|p| p.to_bytes().into_owned())
+                .unwrap_or_default();
             let answer = match wire::decode_control(&bytes) {
                 Ok(req) => {
                     match req.command {
@@ -565,7 +568,16 @@ pub async fn run(
         if opts.rounds.is_some_and(|limit| rounds_run >= limit) {
             shared.view.lock().expect("view lock").finished = true;
             info!(round, rounds_run, "plant finished its rounds");
-            return finish(&shared, &session, http, &ckpt_path, round, &plant, (reward_sum, reward_rounds)).await;
+            return finish(
+                &shared,
+                &session,
+                http,
+                &ckpt_path,
+                round,
+                &plant,
+                (reward_sum, reward_rounds),
+            )
+            .await;
         }
         if !period.is_zero() {
             let next = round_started + period;

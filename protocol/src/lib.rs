@@ -15,7 +15,7 @@ pub use view::{AgentView, Counters};
 pub use wire::{
     ActionMsg, Command, ControlReply, ControlRequest, GossipMsg, PROTOCOL_VERSION, PlantMsg,
     PlantStatusMsg, Reject, RejectCounters, RewardMsg, RunSpec, TelemetryMsg, Timing, Window,
-    decode_action, decode_control, decode_gossip, decode_plant, decode_plant_status,
-    decode_reward, decode_telemetry, encode,
+    decode_action, decode_control, decode_gossip, decode_plant, decode_plant_status, decode_reward,
+    decode_telemetry, encode,
 };
 pub use zenoh;

@@ -75,4 +75,3 @@ pub struct Counters {
     /// Learning rounds timed.
     pub timed_rounds: u64,
 }
-

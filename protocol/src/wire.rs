@@ -468,7 +468,13 @@ pub fn decode_telemetry(bytes: &[u8], key_agent: usize, n: usize) -> Result<Tele
     if msg.degree >= n || msg.neighbours.iter().chain(&msg.missing).any(|&j| j >= n) {
         return Err(Reject::Dimension);
     }
-    finite([msg.mu, msg.td_error, msg.disagreement, msg.q_probe, msg.round_seconds])?;
+    finite([
+        msg.mu,
+        msg.td_error,
+        msg.disagreement,
+        msg.q_probe,
+        msg.round_seconds,
+    ])?;
     Ok(msg)
 }
 

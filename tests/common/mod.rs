@@ -1,0 +1,209 @@
+//! Helpers shared by the multi-process test binaries: free ports, a tiny HTTP client,
+//! bounded waits and role processes that can be killed and restarted.
+#![allow(dead_code)]
+
+use std::io::{Read, Write};
+use std::net::{SocketAddr, TcpStream};
+use std::path::PathBuf;
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+/// The binary under test.
+pub const EXE: &str = env!("CARGO_BIN_EXE_netmarl");
+
+/// A free block of `count` TCP ports on every address in `ips` (checked by binding).
+pub fn free_ports(ips: &[[u8; 4]], count: u16) -> u16 {
+    static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+    let offset = (std::process::id() * 211) % 30_000;
+    loop {
+        let k = NEXT.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        assert!(k < 500, "no free port block");
+        let base = (20_000 + (offset + k * 97) % 40_000) as u16;
+        let all_free = (0..count).all(|p| {
+            ips.iter()
+                .all(|ip| std::net::TcpListener::bind(SocketAddr::from((*ip, base + p))).is_ok())
+        });
+        if all_free {
+            return base;
+        }
+    }
+}
+
+pub fn http_get(addr: SocketAddr, path: &str) -> Option<String> {
+    let mut s = TcpStream::connect_timeout(&addr, Duration::from_millis(500)).ok()?;
+    s.set_read_timeout(Some(Duration::from_secs(2))).ok()?;
+    write!(s, "GET {path} HTTP/1.0\r\nHost: x\r\n\r\n").ok()?;
+    let mut buf = String::new();
+    s.read_to_string(&mut buf).ok()?;
+    let (head, body) = buf.split_once("\r\n\r\n")?;
+    let status = head.split_whitespace().nth(1)?;
+    (status == "200").then(|| body.to_owned())
+}
+
+pub fn state(addr: SocketAddr) -> Option<Value> {
+    serde_json::from_str(&http_get(addr, "/state")?).ok()
+}
+
+pub fn wait_for<T>(what: &str, timeout: Duration, f: impl FnMut() -> Option<T>) -> T {
+    wait_or(what, timeout, f, String::new)
+}
+
+/// [`wait_for`], with `context()` (logs, say) in the timeout's panic message.
+pub fn wait_or<T>(
+    what: &str,
+    timeout: Duration,
+    mut f: impl FnMut() -> Option<T>,
+    context: impl Fn() -> String,
+) -> T {
+    let started = Instant::now();
+    loop {
+        if let Some(v) = f() {
+            return v;
+        }
+        assert!(
+            started.elapsed() < timeout,
+            "timed out after {timeout:?} waiting for {what}\n{}",
+            context()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// One role process that can be killed and started again with the same arguments.
+pub struct Proc {
+    pub args: Vec<String>,
+    pub child: Option<Child>,
+    pub log: PathBuf,
+    pub out: PathBuf,
+}
+
+impl Proc {
+    pub fn start(args: Vec<String>, log: PathBuf) -> Self {
+        let out = log.with_extension("out");
+        let mut p = Self {
+            args,
+            child: None,
+            log,
+            out,
+        };
+        p.spawn();
+        p
+    }
+    pub fn spawn(&mut self) {
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&self.log)
+            .unwrap();
+        let out = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&self.out)
+            .unwrap();
+        let child = Command::new(EXE)
+            .args(&self.args)
+            .env("RUST_LOG", "info,zenoh=warn")
+            .stdout(out)
+            .stderr(log)
+            .spawn()
+            .unwrap();
+        self.child = Some(child);
+    }
+    pub fn kill9(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            c.kill().unwrap();
+            c.wait().unwrap();
+        }
+    }
+    pub fn terminate(&mut self) -> Option<std::process::ExitStatus> {
+        let mut c = self.child.take()?;
+        Command::new("kill")
+            .args(["-TERM", &c.id().to_string()])
+            .status()
+            .unwrap();
+        let started = Instant::now();
+        loop {
+            if let Some(s) = c.try_wait().unwrap() {
+                return Some(s);
+            }
+            if started.elapsed() > Duration::from_secs(20) {
+                c.kill().ok();
+                return c.wait().ok();
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+    /// Waits for the process to exit and returns the last JSON line it printed.
+    pub fn finish(&mut self, timeout: Duration) -> Value {
+        let mut c = self.child.take().expect("running");
+        let started = Instant::now();
+        let status = loop {
+            if let Some(s) = c.try_wait().unwrap() {
+                break s;
+            }
+            assert!(
+                started.elapsed() < timeout,
+                "{:?} did not finish within {timeout:?}",
+                self.args.first()
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        assert!(
+            status.success(),
+            "{:?} exited with {status}",
+            self.args.first()
+        );
+        let text = std::fs::read_to_string(&self.out).unwrap();
+        serde_json::from_str(text.lines().last().expect("a final line")).unwrap()
+    }
+    pub fn alive(&mut self) -> bool {
+        self.child
+            .as_mut()
+            .is_some_and(|c| c.try_wait().unwrap().is_none())
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            c.kill().ok();
+            c.wait().ok();
+        }
+    }
+}
+
+/// One HTTP/1.0 request: `(status, body)`, or none when the server is unreachable.
+pub fn http(
+    addr: SocketAddr,
+    method: &str,
+    path: &str,
+    headers: &[(&str, &str)],
+    body: &[u8],
+) -> Option<(u16, String)> {
+    let mut s = TcpStream::connect_timeout(&addr, Duration::from_millis(500)).ok()?;
+    s.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
+    let mut req = format!(
+        "{method} {path} HTTP/1.0\r\nHost: x\r\nContent-Length: {}\r\n",
+        body.len()
+    );
+    for (k, v) in headers {
+        req.push_str(&format!("{k}: {v}\r\n"));
+    }
+    req.push_str("\r\n");
+    s.write_all(req.as_bytes()).ok()?;
+    // The server may answer (413) before reading the whole body: ignore a failed write.
+    let _ = s.write_all(body);
+    let mut buf = Vec::new();
+    let _ = s.read_to_end(&mut buf);
+    let text = String::from_utf8_lossy(&buf).into_owned();
+    let (head, body) = text.split_once("\r\n\r\n")?;
+    let status = head.split_whitespace().nth(1)?.parse().ok()?;
+    Some((status, body.to_owned()))
+}
+
+/// `GET path` as JSON, when it answers 200.
+pub fn get_json(addr: SocketAddr, path: &str) -> Option<Value> {
+    serde_json::from_str(&http_get(addr, path)?).ok()
+}
