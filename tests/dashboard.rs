@@ -133,6 +133,19 @@ fn the_dashboard_reports_what_the_agents_report_and_keeps_history_across_a_resta
     assert_eq!(run["s"], plant["s"]);
     let topo = get_json(dash, "/api/v1/topology").unwrap();
     assert_eq!(topo["nodes"].as_array().unwrap().len(), N);
+    // Nothing is cut: every intended edge of the shown round is live, and they are the
+    // edges of the run's schedule for that round.
+    let shown: Vec<[u64; 2]> = topo["edges"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| {
+            assert_eq!(e["state"], "live", "{e}");
+            [e["a"].as_u64().unwrap(), e["b"].as_u64().unwrap()]
+        })
+        .collect();
+    let intended: Vec<[u64; 2]> = serde_json::from_value(topo["intended"].clone()).unwrap();
+    assert_eq!(shown, intended, "round {}", topo["round"]);
     for i in 0..N {
         let own = state(agent_http[i]).unwrap();
         let row = &rows[i];

@@ -146,15 +146,15 @@ async fn healthz() -> &'static str {
     "ok\n"
 }
 
-/// Prometheus text exposition: run gauges and per-agent series labelled by `agent`.
-#[utoipa::path(get, path = "/metrics", responses((status = 200, description = "Prometheus text format 0.0.4", content_type = "text/plain")))]
+/// Prometheus metrics (OpenMetrics text): run gauges and per-agent series labelled by `agent`.
+#[utoipa::path(get, path = "/metrics", responses((status = 200, description = "OpenMetrics 1.0 text exposition", content_type = "application/openmetrics-text")))]
 async fn metrics(State(hub): Hs) -> Result<Response, ApiError> {
     let text = crate::metrics::render(&hub)
         .map_err(|_| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "metrics encoding failed"))?;
     Ok((
         [(
             header::CONTENT_TYPE,
-            "text/plain; version=0.0.4; charset=utf-8",
+            "application/openmetrics-text; version=1.0.0; charset=utf-8",
         )],
         text,
     )

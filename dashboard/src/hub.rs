@@ -2,7 +2,7 @@
 //! status, liveliness, state polls) and read by the HTTP handlers. No I/O here: tests
 //! feed it messages directly.
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -18,6 +18,8 @@ use crate::db::{History, Sample};
 
 /// Agents whose Q estimates are tracked (the paper's Fig. 1b shows 5).
 pub const TRACKED_AGENTS: usize = 5;
+/// Telemetry messages kept per agent for the graph.
+const RECENT: usize = 8;
 /// A polled state older than this is not used for the network disagreement.
 const FRESH_STATE: Duration = Duration::from_secs(3);
 
@@ -34,6 +36,8 @@ struct Live {
     plant_alive: bool,
     alive: BTreeSet<usize>,
     telemetry: BTreeMap<usize, (TelemetryMsg, Instant)>,
+    /// The last few telemetry messages per agent, so the graph is drawn from one round.
+    recent: BTreeMap<usize, VecDeque<TelemetryMsg>>,
     views: BTreeMap<usize, (AgentView, Instant)>,
     /// `(rms, max, round)` of the last state poll.
     network_disagreement: Option<(f64, f64, u64)>,
@@ -167,11 +171,12 @@ pub struct TopologyView {
     pub nodes: Vec<usize>,
     /// Agents alive.
     pub alive: Vec<usize>,
-    /// The communication graph as the agents used it last round (from their telemetry):
-    /// every intended edge, with what was heard on it.
+    /// The round the agents mixed in, that `edges` shows: the newest round every live
+    /// agent reported (each agent's telemetry of that round, or its latest before it).
+    pub round: Option<u64>,
+    /// The communication graph of that round as the agents used it (from their
+    /// telemetry): every intended edge, with what was heard on it.
     pub edges: Vec<Edge>,
-    /// Round of the intended graph below.
-    pub intended_round: Option<u64>,
     /// The intended graph of that round (from the run's topology schedule).
     pub intended: Vec<[usize; 2]>,
 }
@@ -235,6 +240,11 @@ impl Hub {
         l.telemetry_received += 1;
         // Zenoh keeps one publisher's order: the last message is the newest (after a
         // plant restart rounds may go back, and that is the truth too).
+        let recent = l.recent.entry(msg.agent).or_default();
+        if recent.len() == RECENT {
+            recent.pop_front();
+        }
+        recent.push_back(msg.clone());
         l.telemetry.insert(msg.agent, (msg, Instant::now()));
     }
 
@@ -350,8 +360,32 @@ impl Hub {
     /// `GET /topology`.
     pub fn topology(&self) -> TopologyView {
         let l = self.live();
+        // Telemetry round t reports the mix of round t - 1. Pick the newest round every
+        // live agent reached, and each agent's message of that round (or its latest
+        // before it), so a changing graph is not drawn from two different rounds.
+        let reporting: Vec<&VecDeque<TelemetryMsg>> = l
+            .recent
+            .iter()
+            .filter(|(i, _)| l.alive.contains(i))
+            .map(|(_, r)| r)
+            .collect();
+        let common = reporting
+            .iter()
+            .filter_map(|r| r.back().map(|m| m.round))
+            .min();
+        let picked: Vec<&TelemetryMsg> = l
+            .recent
+            .values()
+            .filter_map(|r| {
+                r.iter()
+                    .rev()
+                    .find(|m| common.is_none_or(|c| m.round <= c))
+                    .or_else(|| r.back())
+            })
+            .collect();
         let mut edges: BTreeMap<(usize, usize), (bool, bool)> = BTreeMap::new();
-        for (i, (m, _)) in &l.telemetry {
+        for m in picked {
+            let i = &m.agent;
             for &j in m.neighbours.iter().chain(&m.missing) {
                 if j == *i {
                     continue;
@@ -381,9 +415,8 @@ impl Hub {
                 .to_owned(),
             })
             .collect();
-        // The agents mixed round (telemetry round - 1); the plant's round is one ahead.
-        let intended_round = l.plant.as_ref().map(|(p, _)| p.round.saturating_sub(1));
-        let intended = intended_round
+        let mixed_round = common.map(|c| c.saturating_sub(1));
+        let intended = mixed_round
             .map(|r| {
                 self.model
                     .topology
@@ -397,8 +430,8 @@ impl Hub {
         TopologyView {
             nodes: (0..self.n()).collect(),
             alive: l.alive.iter().copied().collect(),
+            round: mixed_round,
             edges,
-            intended_round,
             intended,
         }
     }

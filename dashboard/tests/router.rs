@@ -113,6 +113,8 @@ async fn run_agents_and_topology_reflect_what_was_fed() {
     let edges = topo["edges"].as_array().unwrap();
     assert_eq!(edges.len(), N);
     assert!(edges.iter().all(|e| e["state"] == "partial"), "{edges:?}");
+    // Round 12: agent 0 hears nobody, agent 1 misses agent 0: the 0-1 edge is cut. The
+    // graph waits until every live agent reported round 12.
     hub.on_telemetry(TelemetryMsg {
         neighbours: vec![],
         missing: vec![1],
@@ -125,6 +127,12 @@ async fn run_agents_and_topology_reflect_what_was_fed() {
     });
     let (_, body) = call(&hub, get("/api/v1/topology")).await;
     let topo: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(topo["round"], 10, "agents 2..4 are still at round 11");
+    for i in 2..N {
+        hub.on_telemetry(telemetry(i, 12));
+    }
+    let (_, body) = call(&hub, get("/api/v1/topology")).await;
+    let topo: serde_json::Value = serde_json::from_str(&body).unwrap();
     let e01 = topo["edges"]
         .as_array()
         .unwrap()
@@ -133,7 +141,8 @@ async fn run_agents_and_topology_reflect_what_was_fed() {
         .unwrap()
         .clone();
     assert_eq!(e01["state"], "cut");
-    assert_eq!(topo["intended_round"], 10);
+    assert_eq!(topo["round"], 11);
+    assert!(!topo["intended"].as_array().unwrap().is_empty());
 }
 
 #[tokio::test]

@@ -37,6 +37,16 @@ async fn state(State(sh): State<Arc<Shared>>) -> impl IntoResponse {
 }
 
 async fn metrics(State(sh): State<Arc<Shared>>) -> impl IntoResponse {
+    (
+        [(
+            header::CONTENT_TYPE,
+            "application/openmetrics-text; version=1.0.0; charset=utf-8",
+        )],
+        render(&sh),
+    )
+}
+
+fn render(sh: &Shared) -> (StatusCode, String) {
     let v = sh.view.lock().expect("view lock").clone();
     let mut reg = Registry::default();
     let rounds = Counter::<u64>::default();

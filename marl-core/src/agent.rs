@@ -504,3 +504,72 @@ impl Agent {
         &self.model
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{RunConfig, TopologySpec};
+
+    #[test]
+    fn the_mix_reports_the_distance_to_the_neighbourhood_mean() {
+        let n = 3;
+        let model = Model::new(RunConfig {
+            n,
+            topology: TopologySpec::Full,
+            ..RunConfig::default()
+        })
+        .unwrap();
+        let mut agents: Vec<Agent> = (0..n).map(|i| Agent::new(model.clone(), i)).collect();
+        let mut s = 0.3;
+        let mut last = Vec::new();
+        // Round 0 completes no transition; round 1 produces gossip.
+        for round in 0..2u64 {
+            if round == 0 {
+                agents.iter_mut().for_each(|a| a.start(s));
+            }
+            let acts: Vec<Action> = agents.iter_mut().map(|a| a.act().unwrap()).collect();
+            let obs = Observation {
+                round,
+                s,
+                actions: acts.iter().map(|a| a.a).collect(),
+                means: acts.iter().map(|a| a.eta).collect(),
+                s_next: s * 0.9 + 0.05,
+            };
+            let point = Arc::new(model.point(obs.s, &obs.actions, &obs.means));
+            let graph = model.topology.graph(round);
+            last = agents
+                .iter_mut()
+                .enumerate()
+                .filter_map(|(i, a)| {
+                    a.observe(&obs, -0.1 * i as f64, point.clone(), &graph)
+                        .unwrap()
+                })
+                .collect();
+            s = obs.s_next;
+        }
+        assert_eq!(last.len(), n);
+        let received: Vec<Received<'_>> = last[1..]
+            .iter()
+            .enumerate()
+            .map(|(k, g)| Received {
+                id: k + 1,
+                round: g.round,
+                degree: g.degree,
+                wt: &g.wt,
+            })
+            .collect();
+        let mean = (&last[0].wt + &last[1].wt + &last[2].wt) / 3.0;
+        let expected = (&last[0].wt - mean).norm();
+        let report = agents[0].mix(&received).unwrap();
+        assert!(expected > 0.0);
+        assert!(
+            (report.disagreement - expected).abs() < 1e-15,
+            "{} vs {expected}",
+            report.disagreement
+        );
+        // Hearing nobody: the neighbourhood is the agent itself.
+        let report = agents[1].mix(&[]).unwrap();
+        assert_eq!(report.disagreement, 0.0);
+        assert_eq!(report.missing, vec![0, 2]);
+    }
+}
