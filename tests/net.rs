@@ -36,6 +36,9 @@ struct ClusterSpec {
     checkpoint_every: u64,
     /// Each agent on its own loopback address 127.0.0.(10+i) (for OS-level cuts).
     distinct_addresses: bool,
+    /// Link lease (failure detection). Tests that inject no fault use a long one, so a
+    /// CPU-starved process (CI beside a build) is never taken for a dead one.
+    lease_ms: u64,
 }
 
 impl Default for ClusterSpec {
@@ -50,6 +53,7 @@ impl Default for ClusterSpec {
             action_deadline_ms: 20_000,
             checkpoint_every: 100,
             distinct_addresses: false,
+            lease_ms: 1000,
         }
     }
 }
@@ -124,6 +128,7 @@ impl ClusterSpec {
             plant_http.to_string(),
         ]);
         plant_args.extend([s("--data-dir"), dir.join("plant").display().to_string()]);
+        plant_args.extend([s("--lease-ms"), self.lease_ms.to_string()]);
         if let Some(r) = self.rounds {
             plant_args.extend([s("--rounds"), r.to_string()]);
         }
@@ -155,6 +160,8 @@ impl ClusterSpec {
                 agent_http[i].to_string(),
                 s("--data-dir"),
                 dir.join(format!("agent{i}")).display().to_string(),
+                s("--lease-ms"),
+                self.lease_ms.to_string(),
             ]);
             a.extend([
                 s("--connect"),
@@ -272,6 +279,7 @@ fn a_fault_free_networked_run_is_bit_identical_to_the_simulator() {
             n: 8,
             critic,
             rounds: Some(2000),
+            lease_ms: 5000,
             ..ClusterSpec::default()
         };
         let mut c = spec.start();
@@ -406,6 +414,7 @@ fn bad_gossip_is_rejected_by_reason_and_never_mixed() {
         n: 4,
         topology: TopologySpec::Full,
         rounds: Some(rounds),
+        lease_ms: 5000,
         ..ClusterSpec::default()
     };
     let mut c = spec.start();
