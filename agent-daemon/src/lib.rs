@@ -172,9 +172,9 @@ pub async fn run(
         )));
     }
     let ckpt_path = opts.data_dir.join(format!("agent-{me}.ckpt"));
-    let (mut agent, restored) =
+    let (mut agent, restored, restored_from_previous) =
         match checkpoint::load::<AgentSnapshot>(&ckpt_path, CHECKPOINT_FORMAT)? {
-            Loaded::Fresh => (Agent::new(model.clone(), me), None),
+            Loaded::Fresh => (Agent::new(model.clone(), me), None, false),
             Loaded::Found {
                 round,
                 body,
@@ -186,7 +186,7 @@ pub async fn run(
                     agent = me,
                     round, steps, from_previous, "resumed from checkpoint"
                 );
-                (agent, Some((round, steps)))
+                (agent, Some((round, steps)), from_previous)
             }
         };
     let shared = Arc::new(Shared {
@@ -194,6 +194,7 @@ pub async fn run(
             id: me,
             run: opts.run.clone(),
             restored,
+            restored_from_previous,
             checkpoint_round: restored.map(|r| r.0),
             ..AgentView::default()
         }),
@@ -592,7 +593,13 @@ impl Driver {
             v.counters.round_ms_sum += took * 1e3;
             v.counters.timed_rounds += 1;
         }
-        if round % self.spec.checkpoint_every.max(1) == 0 {
+        // Every `checkpoint_every` rounds since the last checkpoint (not `round % every`:
+        // after missed rounds that would skip checkpoints).
+        let every = self.spec.checkpoint_every.max(1);
+        if self
+            .last_ckpt_round
+            .is_none_or(|last| round + 1 >= last + every)
+        {
             self.checkpoint(agent, round + 1)?;
         }
         Ok(())

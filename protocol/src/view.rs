@@ -49,6 +49,8 @@ pub struct AgentView {
     /// Round and learning steps restored from a checkpoint at start.
     #[schema(value_type = Option<Vec<u64>>)]
     pub restored: Option<(u64, u64)>,
+    /// The newest checkpoint was unusable (torn) and the previous generation was loaded.
+    pub restored_from_previous: bool,
 }
 
 /// Event counters of one agent.
