@@ -27,6 +27,10 @@ enum Command {
     Agent(roles::AgentArgs),
     /// Run the dashboard: REST API, Prometheus metrics, history and the live page.
     Dashboard(roles::DashboardArgs),
+    /// Simulate a run spec fault-free (the reference of the chaos suite); prints JSON.
+    Sim(roles::SimArgs),
+    /// Exit 0 when an HTTP endpoint answers 200 (container healthchecks: no curl needed).
+    Healthcheck(roles::HealthcheckArgs),
     /// Benchmark the networked runtime: rounds/s and per-phase latency vs the zenoh floor.
     BenchNet(bench::BenchNetArgs),
     /// Reproduce the paper's Section V experiment (networked vs centralized, EPG vs SPG).
@@ -49,6 +53,8 @@ fn main() -> ExitCode {
         Command::Plant(args) => roles::plant(args),
         Command::Agent(args) => roles::agent(args),
         Command::Dashboard(args) => roles::dashboard(args),
+        Command::Healthcheck(args) => roles::healthcheck(args),
+        Command::Sim(args) => roles::sim(args),
     };
     match result {
         Ok(code) => code,

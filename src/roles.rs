@@ -311,6 +311,89 @@ pub fn dashboard(args: DashboardArgs) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// `netmarl sim`.
+#[derive(Debug, Args)]
+pub struct SimArgs {
+    #[command(flatten)]
+    spec: SpecArgs,
+    /// Rounds to simulate.
+    #[arg(long, default_value_t = 10_000)]
+    rounds: u64,
+}
+
+/// `netmarl sim`: the fault-free run of a spec in marl-core's simulator (which a
+/// fault-free networked run equals bit for bit); one JSON line with the averaged reward.
+pub fn sim(args: SimArgs) -> Result<ExitCode> {
+    let spec = args.spec.spec()?;
+    let model = marl_core::Model::new(spec.config.clone())?;
+    let mut sim = marl_core::NetworkedSim::new(model);
+    let (mut sum, mut window) = (0.0, std::collections::VecDeque::with_capacity(100));
+    let mut last = None;
+    for _ in 0..args.rounds {
+        let st = sim.step().context("the simulated run diverged")?;
+        sum += st.mean_reward;
+        if window.len() == 100 {
+            window.pop_front();
+        }
+        window.push_back(st.mean_reward);
+        last = Some(st);
+    }
+    let n = args.rounds.max(1) as f64;
+    println!(
+        "{}",
+        serde_json::json!({
+            "rounds": args.rounds,
+            "reward_running": sum / n,
+            "reward_window": window.iter().sum::<f64>() / window.len().max(1) as f64,
+            "disagreement": last.map(|s| s.disagreement),
+        })
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `netmarl healthcheck`.
+#[derive(Debug, Args)]
+pub struct HealthcheckArgs {
+    /// Address of the HTTP endpoint.
+    #[arg(default_value = "127.0.0.1:8080")]
+    addr: SocketAddr,
+    /// Path asked.
+    #[arg(long, default_value = "/healthz")]
+    path: String,
+    /// Give up after this many milliseconds.
+    #[arg(long, default_value_t = 2000)]
+    timeout_ms: u64,
+}
+
+/// `netmarl healthcheck`: GET `path` on `addr`; success when it answers 200.
+pub fn healthcheck(args: HealthcheckArgs) -> Result<ExitCode> {
+    use std::io::{Read, Write};
+    let timeout = Duration::from_millis(args.timeout_ms);
+    let mut s = std::net::TcpStream::connect_timeout(&args.addr, timeout)
+        .with_context(|| format!("cannot connect to {}", args.addr))?;
+    s.set_read_timeout(Some(timeout))?;
+    s.set_write_timeout(Some(timeout))?;
+    write!(
+        s,
+        "GET {} HTTP/1.0\r\nHost: {}\r\n\r\n",
+        args.path, args.addr
+    )?;
+    let mut head = [0u8; 64];
+    let n = s.read(&mut head).context("no answer")?;
+    let line = String::from_utf8_lossy(&head[..n]);
+    let status = line.split_whitespace().nth(1).unwrap_or("");
+    if status == "200" {
+        Ok(ExitCode::SUCCESS)
+    } else {
+        eprintln!(
+            "unhealthy: {} answered {:?}",
+            args.addr,
+            line.lines().next().unwrap_or("")
+        );
+        Ok(ExitCode::FAILURE)
+    }
+}
+
 /// Resolves on Ctrl-C or SIGTERM (docker's stop signal).
 pub async fn shutdown_signal() {
     let ctrl_c = tokio::signal::ctrl_c();
