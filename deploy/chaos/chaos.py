@@ -1,0 +1,677 @@
+#!/usr/bin/env python3
+"""netmarl chaos suite: faults injected into a running compose deployment.
+
+Runs against the stack of deploy/up.sh (or any deployment made by deploy/compose.py):
+links are cut with the host's iptables inside a container's network namespace (nsenter;
+the image holds no tools), nodes are paused, killed and restarted with docker. Each
+scenario: wait healthy -> baseline -> inject -> hold -> heal -> wait healthy -> check,
+every step logged with a timestamp. Writes a JSON report and a Markdown report and exits
+non-zero when any check fails.
+
+Run as root (nsenter, iptables). Usage:
+  deploy/chaos/chaos.py                       # every scenario, N = 8, project netmarl
+  deploy/chaos/chaos.py --only pair-cut,kill  # some scenarios
+"""
+
+import argparse
+import json
+import math
+import os
+import random
+import statistics
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+
+SUBNET = "172.28.0"
+CHAIN = "NETMARL_CHAOS"
+T0 = time.time()
+
+
+def log(msg):
+    print(f"[{time.strftime('%H:%M:%S')} +{time.time() - T0:7.1f}s] {msg}", flush=True)
+
+
+def sh(*args, check=True):
+    r = subprocess.run(args, capture_output=True, text=True)
+    if check and r.returncode != 0:
+        raise RuntimeError(f"{' '.join(args)}: {r.stderr.strip()}")
+    return r.stdout.strip()
+
+
+def agent_ip(i):
+    return f"{SUBNET}.{20 + i}"
+
+
+PLANT_IP = f"{SUBNET}.10"
+
+
+def get_json(url, timeout=1.0):
+    with urllib.request.urlopen(url, timeout=timeout) as r:
+        return json.loads(r.read())
+
+
+class Stack:
+    def __init__(self, project, n, dashboard_port):
+        self.project, self.n, self.port = project, n, dashboard_port
+
+    def container(self, service):
+        out = sh("docker", "ps", "-a", "-q",
+                 "-f", f"label=com.docker.compose.project={self.project}",
+                 "-f", f"label=com.docker.compose.service={service}")
+        if not out:
+            raise RuntimeError(f"no container for service {service} in project {self.project}")
+        return out.splitlines()[0]
+
+    def pid(self, service):
+        return sh("docker", "inspect", "-f", "{{.State.Pid}}", self.container(service))
+
+    def running(self):
+        """service -> (status, restart count)"""
+        out = {}
+        for s in ["plant", "dashboard"] + [f"agent-{i}" for i in range(self.n)]:
+            c = self.container(s)
+            st = sh("docker", "inspect", "-f", "{{.State.Status}} {{.RestartCount}} {{.State.ExitCode}}", c)
+            status, restarts, code = st.split()
+            out[s] = (status, int(restarts), int(code))
+        return out
+
+    def iptables(self, service, *rule):
+        sh("nsenter", "-t", self.pid(service), "-n", "iptables", "-w", *rule)
+
+    def prepare_chain(self, service):
+        pid = self.pid(service)
+        subprocess.run(["nsenter", "-t", pid, "-n", "iptables", "-w", "-N", CHAIN], capture_output=True)
+        r = subprocess.run(["nsenter", "-t", pid, "-n", "iptables", "-w", "-C", "INPUT", "-j", CHAIN],
+                           capture_output=True)
+        if r.returncode != 0:
+            sh("nsenter", "-t", pid, "-n", "iptables", "-w", "-I", "INPUT", "-j", CHAIN)
+        # Preflight: the namespace entered holds the address docker reports.
+        addrs = sh("nsenter", "-t", pid, "-n", "ip", "-4", "-o", "addr")
+        want = PLANT_IP if service == "plant" else agent_ip(int(service.split("-")[1]))
+        if want not in addrs:
+            raise RuntimeError(f"{service}: namespace of pid {pid} does not hold {want}: {addrs}")
+
+    def drop_from(self, service, src_ip, probability=None):
+        self.prepare_chain(service)
+        rule = ["-A", CHAIN, "-s", src_ip]
+        if probability is not None:
+            rule = ["-A", CHAIN, "-m", "statistic", "--mode", "random", "--probability", str(probability)]
+        self.iptables(service, *rule, "-j", "DROP")
+
+    def heal(self, services=None):
+        for s in services or [f"agent-{i}" for i in range(self.n)]:
+            try:
+                self.iptables(s, "-F", CHAIN)
+            except RuntimeError:
+                pass  # no chain yet (or container restarting): nothing to heal
+
+    def cut_pair(self, a, b):
+        self.drop_from(f"agent-{a}", agent_ip(b))
+        self.drop_from(f"agent-{b}", agent_ip(a))
+
+    def agent_state(self, i):
+        return get_json(f"http://{agent_ip(i)}:8080/state")
+
+    def plant_state(self):
+        return get_json(f"http://{PLANT_IP}:8080/state")
+
+    def dashboard(self, path):
+        return get_json(f"http://127.0.0.1:{self.port}{path}", timeout=3)
+
+
+def disagreement(ws):
+    n, k = len(ws), len(ws[0])
+    mean = [sum(w[j] for w in ws) / n for j in range(k)]
+    return math.sqrt(sum(sum((w[j] - mean[j]) ** 2 for j in range(k)) for w in ws) / n)
+
+
+class Sampler(threading.Thread):
+    """Samples the plant and every agent every `period` seconds."""
+
+    def __init__(self, stack, period=0.25):
+        super().__init__(daemon=True)
+        self.stack, self.period = stack, period
+        self.samples, self.lock, self.stop = [], threading.Lock(), threading.Event()
+        self.nan_seen = []
+
+    def snapshot(self):
+        t = time.time()
+        try:
+            p = self.stack.plant_state()
+        except Exception:
+            p = None
+        agents = {}
+        for i in range(self.stack.n):
+            try:
+                agents[i] = self.stack.agent_state(i)
+            except Exception:
+                pass
+        return {"t": t, "plant": p, "agents": agents}
+
+    def run(self):
+        while not self.stop.is_set():
+            s = self.snapshot()
+            for i, a in s["agents"].items():
+                vals = a["theta"] + a["w"] + [a["mu"], a["td_error"]]
+                if not all(math.isfinite(x) for x in vals):
+                    self.nan_seen.append((s["t"], i))
+            ws = [a["w"] for a in s["agents"].values()]
+            s["disagreement"] = disagreement(ws) if len(ws) >= 2 else None
+            with self.lock:
+                self.samples.append(s)
+            time.sleep(self.period)
+
+    def window(self, t0, t1):
+        with self.lock:
+            return [s for s in self.samples if t0 <= s["t"] <= t1]
+
+
+def plant_round(s):
+    return s["plant"]["round"] if s["plant"] else None
+
+
+def rounds_per_s(samples):
+    pts = [(s["t"], plant_round(s)) for s in samples if plant_round(s) is not None]
+    if len(pts) < 2 or pts[-1][0] == pts[0][0]:
+        return 0.0
+    return (pts[-1][1] - pts[0][1]) / (pts[-1][0] - pts[0][0])
+
+
+def median_dis(samples):
+    d = [s["disagreement"] for s in samples if s["disagreement"] is not None]
+    return statistics.median(d) if d else None
+
+
+# On a full graph the critics agree to rounding error (~1e-16) between faults; recovery
+# is judged against max(plateau, FLOOR) so float noise cannot fail or pass a check.
+FLOOR = 1e-9
+
+
+def recovery(sampler, t_heal, plateau, timeout=60, factor=1.5):
+    """Rounds (and seconds) from the heal until the median of 5 consecutive samples is
+    within factor x max(plateau, FLOOR)."""
+    plateau = max(plateau or 0.0, FLOOR)
+    deadline = t_heal + timeout
+    while time.time() < deadline:
+        after = sampler.window(t_heal, time.time())
+        for k in range(len(after) - 4):
+            win = [s["disagreement"] for s in after[k:k + 5] if s["disagreement"] is not None]
+            if len(win) == 5 and statistics.median(win) <= factor * plateau:
+                r0 = next((plant_round(s) for s in after if plant_round(s) is not None), None)
+                r1 = plant_round(after[k + 4])
+                return (r1 - r0 if r0 is not None and r1 is not None else None,
+                        after[k + 4]["t"] - t_heal)
+        time.sleep(0.5)
+    return None, None
+
+
+class Suite:
+    def __init__(self, stack, hold, cycles, checkpoint_every):
+        self.stack, self.hold, self.cycles, self.ckpt = stack, hold, cycles, checkpoint_every
+        self.sampler = Sampler(stack)
+        self.rows, self.failures = [], []
+        self.expected_restarts = {}
+
+    def check(self, row, name, ok, detail):
+        row.setdefault("checks", []).append({"check": name, "ok": bool(ok), "detail": detail})
+        log(f"  check {'PASS' if ok else 'FAIL'}: {name}: {detail}")
+        if not ok:
+            self.failures.append(f"{row['scenario']}: {name}: {detail}")
+
+    def wait_healthy(self, timeout=90):
+        t = time.time()
+        while time.time() - t < timeout:
+            try:
+                states = [self.stack.agent_state(i) for i in range(self.stack.n)]
+                p = self.stack.plant_state()
+                # Every agent sees every agent (its own token included), the plant all.
+                if len(p["alive"]) == self.stack.n and all(
+                        len(set(a["peers_alive"]) | {a["id"]}) == self.stack.n for a in states):
+                    r0 = p["round"]
+                    time.sleep(0.5)
+                    if self.stack.plant_state()["round"] > r0:
+                        return time.time() - t
+            except Exception:
+                pass
+            time.sleep(0.5)
+        raise RuntimeError("the deployment did not become healthy")
+
+    def phase(self, seconds):
+        t0 = time.time()
+        time.sleep(seconds)
+        return self.sampler.window(t0, time.time())
+
+    def common(self, row, base, during, after):
+        row["rounds_per_s"] = {"before": round(rounds_per_s(base), 1),
+                               "during": round(rounds_per_s(during), 1),
+                               "after": round(rounds_per_s(after), 1)}
+        self.check(row, "rounds advance through the fault", rounds_per_s(during) > 0,
+                   f"{row['rounds_per_s']['during']} rounds/s during")
+
+    def scenario(self, name, fn):
+        log(f"=== scenario {name}")
+        row = {"scenario": name}
+        try:
+            healthy = self.wait_healthy()
+            log(f"  healthy ({healthy:.1f} s)")
+            fn(row)
+        except Exception as e:  # a scenario that cannot run is a failure, not a crash
+            self.check(row, "scenario ran", False, repr(e))
+        finally:
+            self.stack.heal()
+        self.rows.append(row)
+
+    # ---- scenarios -----------------------------------------------------------------
+
+    def baseline(self, row):
+        s = self.phase(self.hold * 1.5)
+        row["rounds_per_s"] = {"before": round(rounds_per_s(s), 1)}
+        row["disagreement_plateau"] = median_dis(s)
+        self.plateau = row["disagreement_plateau"]
+        self.check(row, "rounds advance", rounds_per_s(s) > 0, f"{row['rounds_per_s']['before']} rounds/s")
+
+    def pair_cut(self, row):
+        a, b, c = 0, 1, 2
+        base = self.phase(self.hold / 2)
+        plateau = median_dis(base) or self.plateau
+        before_c = self.stack.agent_state(c)
+        t_cut = time.time()
+        self.stack.cut_pair(a, b)
+        log(f"  cut agent-{a} <-> agent-{b}")
+        detected = None
+        while time.time() - t_cut < 10:
+            sa = self.stack.agent_state(a)
+            if b not in sa["peers_alive"]:
+                detected = time.time() - t_cut
+                break
+            time.sleep(0.05)
+        mid = time.time()
+        c_mid = self.stack.agent_state(c)
+        during = self.phase(self.hold)
+        c_end = self.stack.agent_state(c)
+        t_heal = time.time()
+        self.stack.heal()
+        log("  healed")
+        rounds_c = c_end["counters"]["rounds"] - c_mid["counters"]["rounds"]
+        mixed = {j: c_end["mixed_from"].get(str(j), 0) - c_mid["mixed_from"].get(str(j), 0) for j in (a, b)}
+        row["detection_s"] = round(detected, 2) if detected is not None else None
+        row["third_party"] = {"rounds": rounds_c, f"mixed_from_{a}": mixed[a], f"mixed_from_{b}": mixed[b]}
+        peak = max((s["disagreement"] or 0) for s in during) if during else None
+        row["disagreement_plateau"] = plateau
+        row["disagreement_peak"] = peak
+        rec_rounds, rec_s = recovery(self.sampler, t_heal, plateau)
+        row["recovery_rounds"], row["recovery_s"] = rec_rounds, rec_s and round(rec_s, 1)
+        after = self.phase(self.hold / 2)
+        self.common(row, base, during, after)
+        self.check(row, "cut detected by liveliness", detected is not None, f"{row['detection_s']} s")
+        self.check(row, "third pairs keep exchanging every round",
+                   rounds_c > 0 and all(m >= rounds_c - 1 for m in mixed.values()),
+                   f"agent {c}: {rounds_c} rounds, mixed {mixed[a]} from {a} and {mixed[b]} from {b}")
+        self.check(row, "disagreement back within 1.5x plateau", rec_rounds is not None,
+                   f"{rec_rounds} rounds ({row['recovery_s']} s) after the heal")
+        del before_c
+
+    def _partitioned(self, row, groups_cut, label, hold_epochs=None, redraw=None):
+        base = self.phase(self.hold / 2)
+        plateau = median_dis(base) or self.plateau
+        t_inj = time.time()
+        if redraw:
+            epochs, during = hold_epochs, []
+            for e in range(epochs):
+                self.stack.heal()
+                cut = redraw()
+                for (x, y) in cut:
+                    self.stack.cut_pair(x, y)
+                log(f"  epoch {e}: {len(cut)} pairs cut")
+                during += self.phase(self.hold / 2)
+        else:
+            groups_cut()
+            log(f"  {label}")
+            during = self.phase(self.hold)
+        t_heal = time.time()
+        self.stack.heal()
+        log("  healed")
+        row["disagreement_plateau"] = plateau
+        row["disagreement_peak"] = max((s["disagreement"] or 0) for s in during) if during else None
+        rec_rounds, rec_s = recovery(self.sampler, t_heal, plateau)
+        row["recovery_rounds"], row["recovery_s"] = rec_rounds, rec_s and round(rec_s, 1)
+        after = self.phase(self.hold / 2)
+        self.common(row, base, during, after)
+        self.check(row, "disagreement back within 1.5x plateau", rec_rounds is not None,
+                   f"{rec_rounds} rounds ({row['recovery_s']} s) after the heal")
+        del t_inj
+        return during
+
+    def random_drops(self, row):
+        n = self.stack.n
+        keep = min(1.0, 4.0 / n)
+        rng = random.Random(7)
+        pairs = [(x, y) for x in range(n) for y in range(x + 1, n)]
+        row["connectivity_ratio"] = keep
+        self._partitioned(row, None, "", hold_epochs=4,
+                          redraw=lambda: [p for p in pairs if rng.random() >= keep])
+
+    def halves(self, row):
+        n = self.stack.n
+        left, right = list(range(n // 2)), list(range(n // 2, n))
+
+        def cut():
+            for x in left:
+                for y in right:
+                    self.stack.cut_pair(x, y)
+        during = self._partitioned(row, cut, f"partitioned {left} | {right}")
+        gaps = []
+        for s in during:
+            ws_l = [s["agents"][i]["w"] for i in left if i in s["agents"]]
+            ws_r = [s["agents"][i]["w"] for i in right if i in s["agents"]]
+            if ws_l and ws_r:
+                ml = [sum(c) / len(ws_l) for c in zip(*ws_l)]
+                mr = [sum(c) / len(ws_r) for c in zip(*ws_r)]
+                gaps.append(math.dist(ml, mr))
+        row["gap_between_halves_max"] = max(gaps) if gaps else None
+
+    def isolate(self, row):
+        n, x = self.stack.n, 3
+
+        def cut():
+            for y in range(n):
+                if y != x:
+                    self.stack.cut_pair(x, y)
+        self._partitioned(row, cut, f"agent-{x} cut off from every agent (not from the plant)")
+
+    def loss(self, row):
+        node, p = 4, 0.2
+        row["loss_probability"] = p
+        self._partitioned(row, lambda: self.stack.drop_from(f"agent-{node}", None, probability=p),
+                          f"agent-{node}: {p:.0%} of incoming packets dropped")
+
+    def pause(self, row):
+        x = 5
+        base = self.phase(self.hold / 2)
+        plateau = median_dis(base) or self.plateau
+        stale0 = sum(self.stack.agent_state(i)["counters"]["rejected"].get("stale", 0) for i in range(self.stack.n) if i != x)
+        sh("docker", "pause", self.stack.container(f"agent-{x}"))
+        log(f"  paused agent-{x}")
+        during = self.phase(self.hold)
+        t_heal = time.time()
+        sh("docker", "unpause", self.stack.container(f"agent-{x}"))
+        log(f"  unpaused agent-{x}")
+        rec_rounds, rec_s = recovery(self.sampler, t_heal, plateau)
+        after = self.phase(self.hold / 2)
+        stale1 = sum(self.stack.agent_state(i)["counters"]["rejected"].get("stale", 0) for i in range(self.stack.n) if i != x)
+        ts = [s["t"] for s in during + after if s["plant"]]
+        rounds = [plant_round(s) for s in during + after if s["plant"]]
+        gap = 0.0
+        last_t, last_r = None, None
+        for t, r in zip(ts, rounds):
+            if last_r is None or r > last_r:
+                if last_t is not None:
+                    gap = max(gap, t - last_t)
+                last_t, last_r = t, r
+        row["longest_round_gap_s"] = round(gap, 2)
+        row["stale_dropped"] = stale1 - stale0
+        row["disagreement_plateau"] = plateau
+        row["recovery_rounds"], row["recovery_s"] = rec_rounds, rec_s and round(rec_s, 1)
+        self.common(row, base, during, after)
+        self.check(row, "disagreement back within 1.5x plateau", rec_rounds is not None,
+                   f"{rec_rounds} rounds after the unpause")
+
+    def kill(self, row):
+        x = 6
+        svc = f"agent-{x}"
+        base = self.phase(self.hold / 2)
+        lost, rejoin, torn, cycles = [], [], 0, 0
+        # We restart it ourselves: its restart policy would race us (and back off).
+        sh("docker", "update", "--restart", "no", self.stack.container(svc))
+        try:
+            self._kill_cycles(x, svc, lost, rejoin)
+        finally:
+            sh("docker", "update", "--restart", "unless-stopped", self.stack.container(svc))
+        torn = self._torn
+        cycles = len(lost)
+        self._report_kill(row, base, lost, rejoin, torn, cycles)
+
+    def _kill_cycles(self, x, svc, lost, rejoin):
+        self._torn = 0
+        self._lost_upper = []
+        for cycle in range(self.cycles):
+            # SIGKILL the agent process itself (host pid of init's child): immediate, unlike
+            # `docker kill`, whose latency would let the run go on and blur rounds lost.
+            # Its round is read just before (no subprocess in between).
+            c = self.stack.container(svc)
+            started = sh("docker", "inspect", "-f", "{{.State.StartedAt}}", c)
+            init = self.stack.pid(svc)
+            child = int(sh("pgrep", "-P", init).split()[0])
+            before = self.stack.agent_state(x)
+            os.kill(child, 9)
+            t_kill = time.time()
+            plant_at_kill = self.stack.plant_state()["round"]
+            # init (tini) exits with its child and the container stops; start it again.
+            while sh("docker", "inspect", "-f", "{{.State.Running}}", c) == "true":
+                if time.time() - t_kill > 10:
+                    raise RuntimeError(f"{svc} still running 10 s after SIGKILL")
+                time.sleep(0.02)
+            del started
+            sh("docker", "start", c)
+            self.expected_restarts[svc] = self.expected_restarts.get(svc, 0) + 1
+            st = None
+            while time.time() - t_kill < 30:
+                try:
+                    st = self.stack.agent_state(x)
+                    p = self.stack.plant_state()
+                    if st["restored"] and st["steps"] > st["restored"][1] and st["round"] >= p["round"] - 1:
+                        break
+                except Exception:
+                    pass
+                time.sleep(0.1)
+            p = self.stack.plant_state()
+            if not st or not st["restored"]:
+                self._torn += 1
+                log(f"  cycle {cycle}: restarted without a checkpoint: {st}")
+                continue
+            restored_round, restored_steps = st["restored"]
+            # Rounds of learning lost: its last round before the kill minus the round of
+            # the checkpoint it came back from (the plant's round, read after the kill,
+            # is an upper bound: the run goes on meanwhile).
+            lost.append(max(0, before["round"] - restored_round))
+            self._lost_upper.append(max(0, plant_at_kill - restored_round))
+            rejoin.append(p["round"] - plant_at_kill)
+            if st.get("restored_from_previous"):
+                self._torn += 1
+            del before, restored_steps
+
+    def _report_kill(self, row, base, lost, rejoin, torn, cycles):
+        row["cycles"] = cycles
+        row["checkpoint_every"] = self.ckpt
+        row["rounds_lost_max"] = max(lost) if lost else None
+        row["rounds_lost_mean"] = round(statistics.mean(lost), 1) if lost else None
+        row["rounds_lost_upper_bound_max"] = max(self._lost_upper) if self._lost_upper else None
+        row["rounds_to_rejoin_max"] = max(rejoin) if rejoin else None
+        row["torn_checkpoints"] = torn
+        after = self.phase(self.hold / 2)
+        self.common(row, base, base, after)
+        self.check(row, f">= 20 kill/restart cycles, each resumed from its checkpoint",
+                   cycles >= min(20, self.cycles) and cycles == self.cycles, f"{cycles} of {self.cycles}")
+        # The plant may be one round ahead of the agent's last action when the kill lands.
+        self.check(row, "rounds lost <= checkpoint interval", lost and max(lost) <= self.ckpt + 1,
+                   f"max {row['rounds_lost_max']}, mean {row['rounds_lost_mean']} (interval {self.ckpt})")
+        self.check(row, "0 torn checkpoints", torn == 0, f"{torn}")
+
+    def plant_restart(self, row):
+        base = self.phase(self.hold / 2)
+        steps0 = [self.stack.agent_state(i)["steps"] for i in range(self.stack.n)]
+        sh("docker", "restart", "-t", "20", self.stack.container("plant"))
+        self.expected_restarts["plant"] = self.expected_restarts.get("plant", 0)
+        log("  plant restarted")
+        during = self.phase(self.hold)
+        after = self.phase(self.hold / 2)
+        steps1 = [self.stack.agent_state(i)["steps"] for i in range(self.stack.n)]
+        p = self.stack.plant_state()
+        row["plant_restored_round"] = p["restored_round"]
+        row["agents_min_new_steps"] = min(b - a for a, b in zip(steps0, steps1))
+        self.common(row, base, during, after)
+        self.check(row, "plant resumed from its checkpoint", p["restored_round"] is not None, f"round {p['restored_round']}")
+        self.check(row, "agents resume learning", row["agents_min_new_steps"] > 0, f"min new steps {row['agents_min_new_steps']}")
+
+    def dashboard_restart(self, row):
+        base = self.phase(self.hold / 2)
+        h0 = self.stack.dashboard("/api/v1/history?series=reward_window&points=2000")["series"][0]
+        sh("docker", "restart", "-t", "20", self.stack.container("dashboard"))
+        log("  dashboard restarted")
+        t = time.time()
+        h1 = None
+        while time.time() - t < 60:
+            try:
+                h1 = self.stack.dashboard("/api/v1/history?series=reward_window&points=2000")["series"][0]
+                break
+            except Exception:
+                time.sleep(0.5)
+        during = self.phase(self.hold / 2)
+        after = self.phase(self.hold / 2)
+        row["history_rows_before"] = h0["stored"]
+        row["history_rows_after"] = h1 and h1["stored"]
+        self.common(row, base, during, after)
+        first0 = h0["points"][0] if h0["points"] else None
+        first1 = h1["points"][0] if h1 and h1["points"] else None
+        self.check(row, "history before the restart still served",
+                   h1 is not None and h1["stored"] >= h0["stored"] and first0 == first1,
+                   f"{h0['stored']} rows before, {row['history_rows_after']} after; first point {first0} vs {first1}")
+
+    # ---- run ------------------------------------------------------------------------
+
+    def run(self, only):
+        scenarios = [("baseline", self.baseline), ("pair-cut", self.pair_cut),
+                     ("random-drops", self.random_drops), ("halves", self.halves),
+                     ("isolate", self.isolate), ("loss", self.loss), ("pause", self.pause),
+                     ("kill", self.kill), ("plant-restart", self.plant_restart),
+                     ("dashboard-restart", self.dashboard_restart)]
+        self.stack.heal()
+        start = self.stack.running()
+        self.sampler.start()
+        self.plateau = None
+        for name, fn in scenarios:
+            if only and name not in only and name != "baseline":
+                continue
+            self.scenario(name, fn)
+        self.sampler.stop.set()
+        end = self.stack.running()
+        # No container exited except those killed on purpose.
+        unexpected = {s: v for s, v in end.items() if v[0] != "running"}
+        final = {"scenario": "whole run"}
+        self.check(final, "every container running at the end", not unexpected, f"{unexpected or 'all running'}")
+        restarts = {s: end[s][1] - start[s][1] for s in end
+                    if end[s][1] != start[s][1] and s not in self.expected_restarts}
+        self.check(final, "no container restarted by its restart policy except those killed on purpose",
+                   not restarts, f"{restarts or 'none'}")
+        self.check(final, "no NaN or infinity in any agent's state", not self.sampler.nan_seen,
+                   f"{len(self.sampler.nan_seen)} bad samples")
+        with self.sampler.lock:
+            total = len(self.sampler.samples)
+        final["samples"] = total
+        self.rows.append(final)
+
+
+def fault_free_reward(binary, n, rounds, topology, checkpoint_every):
+    """The fault-free run's running averaged reward after `rounds` rounds: the simulator,
+    which a fault-free networked run reproduces bit for bit."""
+    out = sh(binary, "sim", "--n", str(n), "--topology", topology, "--rounds", str(rounds))
+    del checkpoint_every
+    return json.loads(out.splitlines()[-1])
+
+
+def markdown(report):
+    lines = [f"# Chaos report", "",
+             f"Generated by `deploy/chaos/chaos.py` from a real run on {report['date']}: "
+             f"N = {report['n']} agents in containers (compose project `{report['project']}`), "
+             f"topology `{report['topology']}`, checkpoint every {report['checkpoint_every']} rounds, "
+             f"hold {report['hold_s']} s per fault. Machine: {report['machine']}.", "",
+             f"Result: **{'all checks passed' if not report['failures'] else str(len(report['failures'])) + ' check(s) failed'}**.", "",
+             "| scenario | rounds/s before / during / after | figures | checks |",
+             "|---|---|---|---|"]
+    skip = {"scenario", "checks", "rounds_per_s"}
+    for r in report["rows"]:
+        rps = r.get("rounds_per_s", {})
+        rps_s = " / ".join(str(rps.get(k, "–")) for k in ("before", "during", "after")) if rps else "–"
+        figs = []
+        for k, v in r.items():
+            if k in skip:
+                continue
+            if isinstance(v, float):
+                v = f"{v:.3g}"
+            figs.append(f"{k.replace('_', ' ')}: {v}")
+        checks = "<br>".join(f"{'✅' if c['ok'] else '❌'} {c['check']} ({c['detail']})" for c in r.get("checks", []))
+        lines.append(f"| {r['scenario']} | {rps_s} | {'<br>'.join(figs)} | {checks} |")
+    fr = report.get("reward")
+    if fr:
+        lines += ["", "## Final averaged reward vs the fault-free run", "",
+                  f"After {fr['rounds']} rounds the deployment's running averaged reward is "
+                  f"{fr['chaos']:.4f}; the fault-free run (the simulator, which a fault-free "
+                  f"networked run equals bit for bit) gives {fr['fault_free']:.4f} over the same rounds: "
+                  f"difference {fr['chaos'] - fr['fault_free']:+.4f} (tolerance ±{fr['tolerance']}: "
+                  f"{'within' if fr['ok'] else 'OUTSIDE'}).", ""]
+    lines += ["## How the figures are measured", "",
+              "- rounds/s: plant rounds over wall time in each phase, sampled every 0.25 s.",
+              "- disagreement: `sqrt(1/N Σ ||w_i − w̄||²)` from every agent's `/state`; the plateau is the median of the pre-fault phase; recovery is the first time the median of 5 consecutive samples after the heal is within 1.5× max(plateau, 1e-9), in plant rounds (on the full graph the critics of one round agree to rounding error; the measured plateau is set by the agents being read at slightly different rounds, and the floor keeps float noise out of the check).",
+              "- detection: time from the iptables cut until agent A's liveliness no longer shows B.",
+              "- third-party traffic: increase of agent 2's `mixed_from` counters for agents 0 and 1 against its rounds over the cut.",
+              "- kill: SIGKILL of the agent's process (host pid), the container stops with it, then `docker start`; rounds lost = the agent's round read just before the SIGKILL − the checkpoint round it restored (upper bound: the plant's round read just after the kill); rejoin = plant rounds from the kill until the agent acts in the current round again; torn = a restart without a usable latest checkpoint.",
+              "- pause: `docker pause` / `unpause`; longest gap between plant round increments; stale gossip rejected by the other agents.",
+              ""]
+    return "\n".join(lines)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--project", default="netmarl")
+    ap.add_argument("--n", type=int, default=8)
+    ap.add_argument("--dashboard-port", type=int, default=18000)
+    ap.add_argument("--hold", type=float, default=6.0, help="seconds each fault is held")
+    ap.add_argument("--cycles", type=int, default=20, help="kill -9 / restart cycles")
+    ap.add_argument("--checkpoint-every", type=int, default=20)
+    ap.add_argument("--topology", default="full")
+    ap.add_argument("--only", default="", help="comma-separated scenarios (baseline always runs)")
+    ap.add_argument("--bin", default="target/static/x86_64-unknown-linux-gnu/release/netmarl",
+                    help="netmarl binary for the fault-free reference (default: the image's)")
+    ap.add_argument("--tolerance", type=float, default=0.1, help="allowed |reward - fault-free reward|")
+    ap.add_argument("--json", default="docs/chaos-report.json")
+    ap.add_argument("--report", default="docs/CHAOS-REPORT.md")
+    a = ap.parse_args()
+    if os.geteuid() != 0:
+        sys.exit("error: run as root (nsenter + iptables in the containers' namespaces)")
+    stack = Stack(a.project, a.n, a.dashboard_port)
+    suite = Suite(stack, a.hold, a.cycles, a.checkpoint_every)
+    only = set(filter(None, a.only.split(",")))
+    suite.run(only)
+    report = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "n": a.n,
+              "project": a.project, "topology": a.topology, "checkpoint_every": a.checkpoint_every,
+              "hold_s": a.hold, "machine": f"{os.cpu_count()} cores, {os.uname().release}",
+              "rows": suite.rows}
+    try:
+        p = stack.plant_state()
+        ff = fault_free_reward(a.bin, a.n, p["round"], a.topology, a.checkpoint_every)
+        ok = abs(p["mean_reward_running"] - ff["reward_running"]) <= a.tolerance
+        report["reward"] = {"rounds": p["round"], "chaos": p["mean_reward_running"],
+                            "fault_free": ff["reward_running"], "tolerance": a.tolerance, "ok": ok}
+        log(f"reward: chaos {p['mean_reward_running']:.4f} vs fault-free {ff['reward_running']:.4f}")
+        if not ok:
+            suite.failures.append("final averaged reward outside the tolerance of the fault-free run")
+    except Exception as e:
+        suite.failures.append(f"fault-free comparison failed: {e!r}")
+    report["failures"] = suite.failures
+    os.makedirs(os.path.dirname(os.path.abspath(a.json)), exist_ok=True)
+    with open(a.json, "w") as f:
+        json.dump(report, f, indent=1)
+    with open(a.report, "w") as f:
+        f.write(markdown(report))
+    log(f"report: {a.report}, {a.json}")
+    if suite.failures:
+        log("FAILED:\n  " + "\n  ".join(suite.failures))
+        sys.exit(1)
+    log("PASS: every chaos check held")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# Brings the compose deployment up: builds netmarl:local (deploy/build-image.sh),
+# writes the compose file for N agents (default 8) and a dashboard token, starts the
+# stack and waits until the dashboard reports every agent alive and the run advancing.
+# Usage: deploy/up.sh [N]        (deploy/down.sh removes it, volumes included)
+set -euo pipefail
+cd "$(dirname "$0")"
+N="${1:-8}"
+PROJECT="${NETMARL_PROJECT:-netmarl}"
+PORT="${NETMARL_DASHBOARD_PORT:-18000}"
+command -v docker >/dev/null || { echo "error: docker not found" >&2; exit 1; }
+command -v docker-compose >/dev/null || { echo "error: docker-compose not found (apt-get install docker-compose)" >&2; exit 1; }
+./build-image.sh
+mkdir -p generated
+FILE="generated/docker-compose.n$N.yml"
+case "$N" in
+  8) FILE=docker-compose.yml ;;
+  20) FILE=docker-compose.n20.yml ;;
+  *) ./compose.py --n "$N" --port "$PORT" --out "$FILE" ;;
+esac
+# A fresh token per deployment, readable only by its owner.
+umask 077
+if [ ! -s generated/dashboard.token ]; then
+  head -c 16 /dev/urandom | od -An -tx1 | tr -d ' \n' > generated/dashboard.token
+fi
+printf 'NETMARL_DASHBOARD_TOKEN=%s\n' "$(cat generated/dashboard.token)" > generated/env
+echo "up: $FILE (project $PROJECT, N = $N)"
+docker-compose -p "$PROJECT" -f "$FILE" --env-file generated/env up -d --remove-orphans
+echo "up: waiting for the dashboard to see $N agents alive and the run advancing"
+python3 - "$PORT" "$N" <<'PY'
+import json, sys, time, urllib.request
+port, n = sys.argv[1], int(sys.argv[2])
+deadline, first = time.time() + 180, None
+while time.time() < deadline:
+    try:
+        r = json.load(urllib.request.urlopen(f"http://127.0.0.1:{port}/api/v1/run", timeout=2))
+        if r["agents_alive"] == n and r["round"]:
+            if first is None:
+                first = r["round"]
+            elif r["round"] > first:
+                print(f"up: round {r['round']}, {r['rounds_per_second']:.0f} rounds/s, "
+                      f"{r['agents_alive']}/{n} agents alive")
+                sys.exit(0)
+    except Exception:
+        pass
+    time.sleep(1)
+sys.exit("error: the stack did not become healthy within 180 s (docker-compose logs)")
+PY
+echo "dashboard: http://127.0.0.1:$PORT/   token: deploy/generated/dashboard.token"
