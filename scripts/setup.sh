@@ -2,7 +2,8 @@
 # Installs what building and testing netmarl needs beyond the Rust toolchain.
 # Idempotent; safe to run on every CI run.
 #  - the figures' font is embedded (the `dejavu` crate), plots are pure Rust;
-#  - the link-cut test (tests/net.rs) cuts loopback links with iptables;
+#  - the link-cut test (tests/net.rs) cuts loopback links with iptables, and the chaos
+#    suite (deploy/chaos/chaos.py) runs the host's iptables and ip in containers' namespaces;
 #  - the dashboard's browser test (tests/py/dashboard_browser.py) drives Debian's
 #    chromium through chromium-driver with selenium, and parses /metrics with
 #    prometheus_client: Debian packages when missing and we are root (CI is), pip
@@ -14,6 +15,7 @@ command -v python3 >/dev/null || { echo "error: python3 not found (the dashboard
 
 missing=()
 command -v iptables >/dev/null || missing+=(iptables)
+command -v ip >/dev/null || missing+=(iproute2)          # the chaos suite's namespace preflight
 command -v chromium >/dev/null || missing+=(chromium)
 command -v chromedriver >/dev/null || missing+=(chromium-driver)
 if [ ${#missing[@]} -gt 0 ]; then
