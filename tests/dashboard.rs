@@ -9,18 +9,10 @@ use std::time::Duration;
 use serde_json::Value;
 
 mod common;
-use common::{Proc, free_ports, get_json, http, state, wait_for, wait_or};
+use common::{Proc, bits, free_ports, get_json, http, state, wait_for, wait_or};
 
 const N: usize = 6;
 const TOKEN: &str = "test-token-0123456789abcdef";
-
-fn bits(v: &Value) -> Vec<u64> {
-    v.as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap().to_bits())
-        .collect()
-}
 
 fn auth() -> String {
     format!("Bearer {TOKEN}")

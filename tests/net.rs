@@ -14,7 +14,7 @@ use marl_core::{Model, NetworkedSim};
 use serde_json::Value;
 
 mod common;
-use common::{Proc, free_ports, http_get, state, wait_for};
+use common::{Proc, bits, free_ports, http_get, state, wait_for};
 
 struct Cluster {
     _dir: tempfile::TempDir,
@@ -225,14 +225,6 @@ impl Cluster {
         }
         out
     }
-}
-
-fn bits(v: &Value) -> Vec<u64> {
-    v.as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap().to_bits())
-        .collect()
 }
 
 fn vec_bits(xs: impl IntoIterator<Item = f64>) -> Vec<u64> {

@@ -89,6 +89,14 @@ pub enum DashboardError {
     /// The history database.
     #[error(transparent)]
     Db(#[from] db::DbError),
+    /// The history database's directory could not be created.
+    #[error("cannot create {}: {source}", dir.display())]
+    DataDir {
+        /// The directory.
+        dir: PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
     /// HTTP bind failed.
     #[error("http {addr}: {source}")]
     Http {
@@ -131,10 +139,9 @@ pub async fn run(
     let history = match &opts.db {
         Some(path) => {
             if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-                std::fs::create_dir_all(dir).map_err(|e| {
-                    db::DbError::from(rusqlite::Error::InvalidPath(
-                        format!("{}: {e}", dir.display()).into(),
-                    ))
+                std::fs::create_dir_all(dir).map_err(|source| DashboardError::DataDir {
+                    dir: dir.to_owned(),
+                    source,
                 })?;
             }
             Some(db::History::open(path, &opts.run, opts.retention)?)

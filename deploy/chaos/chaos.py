@@ -277,7 +277,6 @@ class Suite:
         a, b, c = 0, 1, 2
         base = self.phase(self.hold / 2)
         plateau = median_dis(base) or self.plateau
-        before_c = self.stack.agent_state(c)
         t_cut = time.time()
         self.stack.cut_pair(a, b)
         log(f"  cut agent-{a} <-> agent-{b}")
@@ -312,12 +311,10 @@ class Suite:
                    f"agent {c}: {rounds_c} rounds, mixed {mixed[a]} from {a} and {mixed[b]} from {b}")
         self.check(row, "disagreement back within 1.5x plateau", rec_rounds is not None,
                    f"{rec_rounds} rounds ({row['recovery_s']} s) after the heal")
-        del before_c
 
     def _partitioned(self, row, groups_cut, label, hold_epochs=None, redraw=None):
         base = self.phase(self.hold / 2)
         plateau = median_dis(base) or self.plateau
-        t_inj = time.time()
         if redraw:
             epochs, during = hold_epochs, []
             for e in range(epochs):
@@ -342,7 +339,6 @@ class Suite:
         self.common(row, base, during, after)
         self.check(row, "disagreement back within 1.5x plateau", rec_rounds is not None,
                    f"{rec_rounds} rounds ({row['recovery_s']} s) after the heal")
-        del t_inj
         return during
 
     def random_drops(self, row):
@@ -442,7 +438,6 @@ class Suite:
             # `docker kill`, whose latency would let the run go on and blur rounds lost.
             # Its round is read just before (no subprocess in between).
             c = self.stack.container(svc)
-            started = sh("docker", "inspect", "-f", "{{.State.StartedAt}}", c)
             init = self.stack.pid(svc)
             child = int(sh("pgrep", "-P", init).split()[0])
             before = self.stack.agent_state(x)
@@ -454,7 +449,6 @@ class Suite:
                 if time.time() - t_kill > 10:
                     raise RuntimeError(f"{svc} still running 10 s after SIGKILL")
                 time.sleep(0.02)
-            del started
             sh("docker", "start", c)
             self.expected_restarts[svc] = self.expected_restarts.get(svc, 0) + 1
             st = None
@@ -472,7 +466,7 @@ class Suite:
                 self._torn += 1
                 log(f"  cycle {cycle}: restarted without a checkpoint: {st}")
                 continue
-            restored_round, restored_steps = st["restored"]
+            restored_round = st["restored"][0]
             # Rounds of learning lost: its last round before the kill minus the round of
             # the checkpoint it came back from (the plant's round, read after the kill,
             # is an upper bound: the run goes on meanwhile).
@@ -481,7 +475,6 @@ class Suite:
             rejoin.append(p["round"] - plant_at_kill)
             if st.get("restored_from_previous"):
                 self._torn += 1
-            del before, restored_steps
 
     def _report_kill(self, row, base, lost, rejoin, torn, cycles):
         row["cycles"] = cycles
@@ -574,11 +567,10 @@ class Suite:
         self.rows.append(final)
 
 
-def fault_free_reward(binary, n, rounds, topology, checkpoint_every):
+def fault_free_reward(binary, n, rounds, topology):
     """The fault-free run's running averaged reward after `rounds` rounds: the simulator,
     which a fault-free networked run reproduces bit for bit."""
     out = sh(binary, "sim", "--n", str(n), "--topology", topology, "--rounds", str(rounds))
-    del checkpoint_every
     return json.loads(out.splitlines()[-1])
 
 
@@ -651,7 +643,7 @@ def main():
               "rows": suite.rows}
     try:
         p = stack.plant_state()
-        ff = fault_free_reward(a.bin, a.n, p["round"], a.topology, a.checkpoint_every)
+        ff = fault_free_reward(a.bin, a.n, p["round"], a.topology)
         ok = abs(p["mean_reward_running"] - ff["reward_running"]) <= a.tolerance
         report["reward"] = {"rounds": p["round"], "chaos": p["mean_reward_running"],
                             "fault_free": ff["reward_running"], "tolerance": a.tolerance, "ok": ok}

@@ -31,15 +31,18 @@ pub fn free_ports(ips: &[[u8; 4]], count: u16) -> u16 {
     }
 }
 
+/// `GET path`: the body when it answers 200.
 pub fn http_get(addr: SocketAddr, path: &str) -> Option<String> {
-    let mut s = TcpStream::connect_timeout(&addr, Duration::from_millis(500)).ok()?;
-    s.set_read_timeout(Some(Duration::from_secs(2))).ok()?;
-    write!(s, "GET {path} HTTP/1.0\r\nHost: x\r\n\r\n").ok()?;
-    let mut buf = String::new();
-    s.read_to_string(&mut buf).ok()?;
-    let (head, body) = buf.split_once("\r\n\r\n")?;
-    let status = head.split_whitespace().nth(1)?;
-    (status == "200").then(|| body.to_owned())
+    http(addr, "GET", path, &[], b"").and_then(|(status, body)| (status == 200).then_some(body))
+}
+
+/// The bit patterns of a JSON array of numbers (exact float comparisons).
+pub fn bits(v: &Value) -> Vec<u64> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap().to_bits())
+        .collect()
 }
 
 pub fn state(addr: SocketAddr) -> Option<Value> {
