@@ -2,7 +2,8 @@
 //!
 //! Layout: one header line `{"format", "version", "round", "len", "crc32"}` then `len`
 //! bytes of JSON body. Writing goes to a temp file in the same directory, fsync, rename
-//! over the target (the old target is kept as `<name>.prev` first), fsync the directory.
+//! over the target (the old target is kept as `<name>.prev` first, through a second link,
+//! so the target name never goes missing), fsync the directory.
 //! A kill at any point leaves either the old or the new checkpoint whole; loading
 //! verifies length and checksum and falls back to `.prev`.
 
@@ -84,8 +85,19 @@ pub fn save<T: Serialize>(
         f.write_all(&body).map_err(io(&tmp))?;
         f.sync_all().map_err(io(&tmp))?;
     }
+    // Keep the current generation as `.prev` without ever unlinking `path`: a second name
+    // for it is made (hard link, or a copy where links are not supported) and renamed over
+    // `.prev`. Renaming `path` itself away would leave a window in which no newest
+    // generation exists, and a kill there would fall back to `.prev` needlessly.
     if path.exists() {
-        fs::rename(path, prev_of(path)).map_err(io(path))?;
+        let mut link_name = path.as_os_str().to_owned();
+        link_name.push(".prev.tmp");
+        let link = PathBuf::from(link_name);
+        let _ = fs::remove_file(&link);
+        if fs::hard_link(path, &link).is_err() {
+            fs::copy(path, &link).map_err(io(&link))?;
+        }
+        fs::rename(&link, prev_of(path)).map_err(io(&link))?;
     }
     fs::rename(&tmp, path).map_err(io(path))?;
     File::open(dir)
@@ -185,5 +197,45 @@ mod tests {
         // Another format is not this checkpoint.
         save(&p, "x", 30, &vec![4.0]).unwrap();
         assert!(load::<Vec<f64>>(&p, "y").is_err());
+    }
+    #[test]
+    fn the_newest_generation_is_readable_at_every_instant_of_a_save() {
+        // A reader polls while a writer saves repeatedly: it must never find the newest
+        // name missing or unreadable (a kill at that instant would restore `.prev`).
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.ckpt");
+        save(&p, "x", 0, &vec![0.0; 64]).unwrap();
+        let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let reader = {
+            let (p, done) = (p.clone(), done.clone());
+            std::thread::spawn(move || {
+                let (mut reads, mut bad) = (0u64, 0u64);
+                while !done.load(std::sync::atomic::Ordering::Relaxed) {
+                    match load::<Vec<f64>>(&p, "x") {
+                        Ok(Loaded::Found {
+                            from_previous: false,
+                            ..
+                        }) => {}
+                        _ => bad += 1,
+                    }
+                    reads += 1;
+                }
+                (reads, bad)
+            })
+        };
+        for round in 1..=300 {
+            save(&p, "x", round, &vec![round as f64; 64]).unwrap();
+        }
+        done.store(true, std::sync::atomic::Ordering::Relaxed);
+        let (reads, bad) = reader.join().unwrap();
+        assert!(reads > 0);
+        assert_eq!(
+            bad, 0,
+            "{bad} of {reads} reads found no intact newest generation"
+        );
+        match load::<Vec<f64>>(&prev_of(&p), "x").unwrap() {
+            Loaded::Found { round, .. } => assert_eq!(round, 299),
+            Loaded::Fresh => panic!("no previous generation"),
+        }
     }
 }
