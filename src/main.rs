@@ -6,6 +6,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod bench;
+mod bench_core;
 mod replicate;
 mod roles;
 
@@ -33,6 +34,8 @@ enum Command {
     Healthcheck(roles::HealthcheckArgs),
     /// Benchmark the networked runtime: rounds/s and per-phase latency vs the zenoh floor.
     BenchNet(bench::BenchNetArgs),
+    /// Benchmark marl-core: simulator steps/s and the replicate workload (bench/core.py sets them beside numpy).
+    BenchCore(bench_core::BenchCoreArgs),
     /// Reproduce the paper's Section V experiment (networked vs centralized, EPG vs SPG).
     Replicate(replicate::ReplicateArgs),
 }
@@ -50,6 +53,7 @@ fn main() -> ExitCode {
         Command::Replicate(args) => replicate::run(args),
         Command::Up(args) => roles::up(args),
         Command::BenchNet(args) => bench::run(args),
+        Command::BenchCore(args) => bench_core::run(args),
         Command::Plant(args) => roles::plant(args),
         Command::Agent(args) => roles::agent(args),
         Command::Dashboard(args) => roles::dashboard(args),
