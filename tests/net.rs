@@ -333,50 +333,25 @@ fn bad_peer(
                 let now = round_of();
                 for to in 0..n {
                     let from = (to + 1) % n;
-                    let good = |w: Vec<f64>| {
-                        serde_json::to_vec(&protocol::GossipMsg {
-                            v: 1,
-                            round: now,
+                    let msg = |round: u64, from: usize, w: Vec<f64>| {
+                        protocol::encode_round(&protocol::GossipMsg {
+                            v: protocol::PROTOCOL_VERSION,
+                            round,
                             from,
                             degree: 1,
                             w,
                         })
-                        .unwrap()
                     };
-                    let nan = format!(
-                        r#"{{"v":1,"round":{now},"from":{from},"degree":1,"w":[NaN{}]}}"#,
-                        ",0".repeat(k - 1)
-                    )
-                    .into_bytes();
-                    let inf = format!(
-                        r#"{{"v":1,"round":{now},"from":{from},"degree":1,"w":[1e999{}]}}"#,
-                        ",0".repeat(k - 1)
-                    )
-                    .into_bytes();
-                    let other_id = serde_json::to_vec(&protocol::GossipMsg {
-                        v: 1,
-                        round: now,
-                        from: (from + 1) % n,
-                        degree: 1,
-                        w: vec![9.0; k],
-                    })
-                    .unwrap();
-                    let stale = serde_json::to_vec(&protocol::GossipMsg {
-                        v: 1,
-                        round: 0,
-                        from,
-                        degree: 1,
-                        w: vec![9.0; k],
-                    })
-                    .unwrap();
-                    let future = serde_json::to_vec(&protocol::GossipMsg {
-                        v: 1,
-                        round: now + 100,
-                        from,
-                        degree: 1,
-                        w: vec![9.0; k],
-                    })
-                    .unwrap();
+                    let good = |w: Vec<f64>| msg(now, from, w);
+                    let mut nan_w = vec![0.0; k];
+                    nan_w[0] = f64::NAN;
+                    let nan = good(nan_w);
+                    let mut inf_w = vec![0.0; k];
+                    inf_w[k - 1] = f64::INFINITY;
+                    let inf = good(inf_w);
+                    let other_id = msg(now, (from + 1) % n, vec![9.0; k]);
+                    let stale = msg(0, from, vec![9.0; k]);
+                    let future = msg(now + 100, from, vec![9.0; k]);
                     let huge = vec![b' '; 1_000_000];
                     for payload in [
                         nan,

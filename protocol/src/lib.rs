@@ -16,6 +16,6 @@ pub use wire::{
     ActionMsg, Command, ControlReply, ControlRequest, GossipMsg, PROTOCOL_VERSION, PlantMsg,
     PlantStatusMsg, Reject, RejectCounters, RewardMsg, RunSpec, TelemetryMsg, Timing, Window,
     decode_action, decode_control, decode_gossip, decode_plant, decode_plant_status, decode_reward,
-    decode_telemetry, encode,
+    decode_telemetry, encode, encode_round,
 };
 pub use zenoh;

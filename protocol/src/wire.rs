@@ -1,9 +1,16 @@
 //! Wire types and the one validating decode path.
 //!
 //! Every message carries the protocol version `v`. Decoders check, in order: size cap,
-//! JSON shape, version, sender id in the key == id in the payload, addressee, dimensions
+//! shape, version, sender id in the key == id in the payload, addressee, dimensions
 //! from the run spec, finiteness, and the round window. A failure is a [`Reject`] reason,
 //! counted in [`RejectCounters`]; a rejected message is never used.
+//!
+//! Two encodings. The per-round messages ([`PlantMsg`], [`RewardMsg`], [`ActionMsg`],
+//! [`GossipMsg`]) are binary ([`encode_round`], postcard: f64 as its 8 bytes, so exact
+//! by construction): every agent decodes the joint action (2N floats) and its
+//! neighbours' critics each round, and JSON float parsing was a quarter of a round's CPU.
+//! Everything else (spec, telemetry, status, control, state) is JSON ([`encode`]), for
+//! people and tools.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -12,7 +19,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 /// Version of this contract; a message of another version is rejected.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 
 /// Timing of a run (all in milliseconds).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -57,7 +64,7 @@ pub struct RunSpec {
 
 /// What the plant publishes on its `plant` key.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
 pub enum PlantMsg {
     /// "Act in state `s` for round `round`": bootstrapping, and after a plant restart.
     Prompt {
@@ -321,13 +328,30 @@ impl RejectCounters {
     }
 }
 
-/// Serialises any wire message.
+/// Serialises a JSON wire message (spec, telemetry, status, control).
 pub fn encode<T: Serialize>(msg: &T) -> Vec<u8> {
     serde_json::to_vec(msg).expect("wire types always serialise")
 }
 
-/// Bytes a JSON float can take at most (sign, 17 digits, point, exponent, comma).
-const FLOAT_BYTES: usize = 26;
+/// Serialises a per-round message (plant, reward, action, gossip): binary.
+pub fn encode_round<T: Serialize>(msg: &T) -> Vec<u8> {
+    postcard::to_allocvec(msg).expect("wire types always serialise")
+}
+
+/// Bytes a binary float takes.
+const BIN_FLOAT_BYTES: usize = 8;
+
+/// Decodes a binary per-round message: size cap first, then the whole payload must be
+/// exactly one message (trailing bytes are malformed).
+fn parse_round<'a, T: Deserialize<'a>>(bytes: &'a [u8], cap: usize) -> Result<T, Reject> {
+    if bytes.len() > cap {
+        return Err(Reject::TooLarge);
+    }
+    match postcard::take_from_bytes(bytes) {
+        Ok((msg, [])) => Ok(msg),
+        _ => Err(Reject::Malformed),
+    }
+}
 
 fn parse<'a, T: Deserialize<'a>>(bytes: &'a [u8], cap: usize) -> Result<T, Reject> {
     if bytes.len() > cap {
@@ -398,7 +422,7 @@ pub fn decode_gossip(
     k: usize,
     window: Window,
 ) -> Result<GossipMsg, Reject> {
-    let msg: GossipMsg = parse(bytes, 256 + FLOAT_BYTES * k)?;
+    let msg: GossipMsg = parse_round(bytes, 64 + BIN_FLOAT_BYTES * k)?;
     version(msg.v)?;
     if msg.from != key_from || key_from >= n || key_from == me {
         return Err(Reject::Sender);
@@ -421,7 +445,7 @@ pub fn decode_action(
     n: usize,
     window: Window,
 ) -> Result<ActionMsg, Reject> {
-    let msg: ActionMsg = parse(bytes, 512)?;
+    let msg: ActionMsg = parse_round(bytes, 64)?;
     version(msg.v)?;
     if msg.agent != key_agent || key_agent >= n {
         return Err(Reject::Sender);
@@ -433,7 +457,7 @@ pub fn decode_action(
 
 /// Decodes the plant's message for a run with `n` agents.
 pub fn decode_plant(bytes: &[u8], n: usize) -> Result<PlantMsg, Reject> {
-    let msg: PlantMsg = parse(bytes, 1024 + 2 * FLOAT_BYTES * n + 8 * n)?;
+    let msg: PlantMsg = parse_round(bytes, 64 + 2 * BIN_FLOAT_BYTES * n + 10 * n)?;
     match &msg {
         PlantMsg::Prompt { v, s, .. } => {
             version(*v)?;
@@ -504,7 +528,7 @@ pub fn decode_control(bytes: &[u8]) -> Result<ControlRequest, Reject> {
 
 /// Decodes agent `me`'s reward received on key `reward/<key_agent>`.
 pub fn decode_reward(bytes: &[u8], key_agent: usize, me: usize) -> Result<RewardMsg, Reject> {
-    let msg: RewardMsg = parse(bytes, 512)?;
+    let msg: RewardMsg = parse_round(bytes, 64)?;
     version(msg.v)?;
     if msg.agent != key_agent || key_agent != me {
         return Err(Reject::Addressee);
@@ -518,7 +542,7 @@ mod tests {
     use super::*;
 
     fn gossip(round: u64, from: usize, w: Vec<f64>) -> Vec<u8> {
-        encode(&GossipMsg {
+        encode_round(&GossipMsg {
             v: PROTOCOL_VERSION,
             round,
             from,
@@ -556,20 +580,37 @@ mod tests {
                 .round,
             11
         );
-        let nan = br#"{"v":1,"round":10,"from":1,"degree":2,"w":[NaN,0,0]}"#;
-        assert_eq!(decode_gossip(nan, 1, 0, 0, 4, 3, W), Err(Reject::NonFinite));
-        let inf = br#"{"v":1,"round":10,"from":1,"degree":2,"w":[1e999,0,0]}"#;
-        assert_eq!(decode_gossip(inf, 1, 0, 0, 4, 3, W), Err(Reject::NonFinite));
+        let nan = gossip(10, 1, vec![f64::NAN, 0.0, 0.0]);
+        assert_eq!(
+            decode_gossip(&nan, 1, 0, 0, 4, 3, W),
+            Err(Reject::NonFinite)
+        );
+        let inf = gossip(10, 1, vec![0.0, f64::NEG_INFINITY, 0.0]);
+        assert_eq!(
+            decode_gossip(&inf, 1, 0, 0, 4, 3, W),
+            Err(Reject::NonFinite)
+        );
         assert_eq!(
             decode_gossip(b"{not json", 1, 0, 0, 4, 3, W),
+            Err(Reject::Malformed)
+        );
+        // Cut short, or with bytes after the message.
+        assert_eq!(
+            decode_gossip(&ok[..ok.len() - 1], 1, 0, 0, 4, 3, W),
+            Err(Reject::Malformed)
+        );
+        let mut long = ok.clone();
+        long.push(0);
+        assert_eq!(
+            decode_gossip(&long, 1, 0, 0, 4, 3, W),
             Err(Reject::Malformed)
         );
         assert_eq!(
             decode_gossip(&vec![b' '; 1 << 20], 1, 0, 0, 4, 3, W),
             Err(Reject::TooLarge)
         );
-        let v2 = encode(&GossipMsg {
-            v: 2,
+        let v2 = encode_round(&GossipMsg {
+            v: PROTOCOL_VERSION + 1,
             round: 10,
             from: 1,
             degree: 2,
@@ -594,7 +635,7 @@ mod tests {
     #[test]
     fn plant_and_action_messages_are_checked() {
         let step = PlantMsg::Step {
-            v: 1,
+            v: PROTOCOL_VERSION,
             round: 3,
             s: 0.1,
             actions: vec![0.0; 2],
@@ -602,10 +643,13 @@ mod tests {
             s_next: 0.2,
             missing: vec![],
         };
-        assert_eq!(decode_plant(&encode(&step), 2).unwrap(), step);
-        assert_eq!(decode_plant(&encode(&step), 3), Err(Reject::Dimension));
-        let act = encode(&ActionMsg {
-            v: 1,
+        assert_eq!(decode_plant(&encode_round(&step), 2).unwrap(), step);
+        assert_eq!(
+            decode_plant(&encode_round(&step), 3),
+            Err(Reject::Dimension)
+        );
+        let act = encode_round(&ActionMsg {
+            v: PROTOCOL_VERSION,
             round: 5,
             agent: 1,
             a: 0.3,
