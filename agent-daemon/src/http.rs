@@ -39,13 +39,14 @@ async fn state(State(sh): State<Arc<Shared>>) -> impl IntoResponse {
 }
 
 async fn metrics(State(sh): State<Arc<Shared>>) -> impl IntoResponse {
-    let (id, rounds, steps, sent, received, resyncs, timeouts, degree) = {
+    let (id, rounds, steps, sent, sent_bytes, received, resyncs, timeouts, degree) = {
         let v = sh.view.lock().expect("view lock");
         (
             v.id,
             v.counters.rounds,
             v.steps,
             v.counters.gossip_sent,
+            v.counters.gossip_bytes_sent,
             v.counters.gossip_received,
             v.counters.resyncs,
             v.counters.gossip_timeouts,
@@ -75,6 +76,12 @@ async fn metrics(State(sh): State<Arc<Shared>>) -> impl IntoResponse {
         "netmarl_agent_gossip_sent",
         "Gossip messages sent",
         sent,
+    );
+    counter(
+        &mut reg,
+        "netmarl_agent_gossip_sent_bytes",
+        "Gossip payload bytes sent",
+        sent_bytes,
     );
     counter(
         &mut reg,

@@ -50,6 +50,9 @@ pub struct AgentOptions {
     pub http: Option<SocketAddr>,
     /// How long to keep asking for the run spec before giving up.
     pub spec_timeout: Duration,
+    /// A session shared by every role of an embedded run (then `net` is unused and the
+    /// session is left open at the end); none: open one from `net`.
+    pub shared_session: Option<zenoh::Session>,
 }
 
 /// Why the daemon stopped with an error.
@@ -152,9 +155,15 @@ pub async fn run(
 ) -> Result<AgentView, DaemonError> {
     let keys = Keys::new(&opts.run)?;
     let me = opts.id;
-    let session = zenoh::open(protocol::zenoh_config(&opts.net)?)
-        .await
-        .map_err(zerr)?;
+    let (session, owned) = match &opts.shared_session {
+        Some(s) => (s.clone(), false),
+        None => (
+            zenoh::open(protocol::zenoh_config(&opts.net)?)
+                .await
+                .map_err(zerr)?,
+            true,
+        ),
+    };
     let _alive = session
         .liveliness()
         .declare_token(keys.alive_agent(me))
@@ -349,10 +358,26 @@ pub async fn run(
     };
     info!(agent = me, run = %opts.run, n, k, "agent ready");
 
+    // Publishers are declared once (zenoh caches a declared key's routes); gossip ones on
+    // first use, per neighbour.
+    let action_pub = session
+        .declare_publisher(keys.action(me))
+        .congestion_control(zenoh::qos::CongestionControl::Drop)
+        .express(true)
+        .await
+        .map_err(zerr)?;
+    let telemetry_pub = session
+        .declare_publisher(keys.telemetry(me))
+        .congestion_control(zenoh::qos::CongestionControl::Drop)
+        .await
+        .map_err(zerr)?;
     let mut driver = Driver {
         me,
         keys: keys.clone(),
         session: session.clone(),
+        action_pub,
+        telemetry_pub,
+        gossip_pubs: BTreeMap::new(),
         shared: shared.clone(),
         spec,
         steps: BTreeMap::new(),
@@ -380,7 +405,9 @@ pub async fn run(
     if let Some(h) = http {
         h.abort();
     }
-    session.close().await.map_err(zerr)?;
+    if owned {
+        session.close().await.map_err(zerr)?;
+    }
     result?;
     Ok(shared.view())
 }
@@ -407,6 +434,9 @@ struct Driver {
     me: usize,
     keys: Keys,
     session: zenoh::Session,
+    action_pub: zenoh::pubsub::Publisher<'static>,
+    telemetry_pub: zenoh::pubsub::Publisher<'static>,
+    gossip_pubs: BTreeMap<usize, zenoh::pubsub::Publisher<'static>>,
     shared: Arc<Shared>,
     spec: RunSpec,
     steps: BTreeMap<u64, PlantMsg>,
@@ -495,7 +525,7 @@ impl Driver {
             Err(e) => return Err(e.into()),
         };
         if let Some(g) = gossip {
-            let payload = protocol::encode(&GossipMsg {
+            let payload = protocol::encode_round(&GossipMsg {
                 v: PROTOCOL_VERSION,
                 round,
                 from: self.me,
@@ -504,19 +534,26 @@ impl Driver {
             });
             let intended = agent.pending_neighbours().to_vec();
             for &j in &intended {
-                self.session
-                    .put(self.keys.gossip(self.me, j), payload.clone())
-                    .congestion_control(zenoh::qos::CongestionControl::Drop)
-                    .express(true)
+                if !self.gossip_pubs.contains_key(&j) {
+                    let p = self
+                        .session
+                        .declare_publisher(self.keys.gossip(self.me, j))
+                        .congestion_control(zenoh::qos::CongestionControl::Drop)
+                        .express(true)
+                        .await
+                        .map_err(zerr)?;
+                    self.gossip_pubs.insert(j, p);
+                }
+                self.gossip_pubs[&j]
+                    .put(payload.clone())
                     .await
                     .map_err(zerr)?;
             }
-            self.shared
-                .view
-                .lock()
-                .expect("view lock")
-                .counters
-                .gossip_sent += intended.len() as u64;
+            {
+                let mut v = self.shared.view.lock().expect("view lock");
+                v.counters.gossip_sent += intended.len() as u64;
+                v.counters.gossip_bytes_sent += (payload.len() * intended.len()) as u64;
+            }
             let gossip_started = Instant::now();
             let timed_out = self.wait_for_gossip(round, &intended).await;
             let gossip_ms = gossip_started.elapsed().as_secs_f64() * 1e3;
@@ -582,9 +619,8 @@ impl Driver {
                 round_seconds: took,
             }
         };
-        self.session
-            .put(self.keys.telemetry(self.me), protocol::encode(&telemetry))
-            .congestion_control(zenoh::qos::CongestionControl::Drop)
+        self.telemetry_pub
+            .put(protocol::encode(&telemetry))
             .await
             .map_err(zerr)?;
         self.shared.round_seconds.observe(took);
@@ -638,10 +674,8 @@ impl Driver {
             eta: action.eta,
         };
         self.shared.round_now.store(round, Ordering::Release);
-        self.session
-            .put(self.keys.action(self.me), protocol::encode(&msg))
-            .congestion_control(zenoh::qos::CongestionControl::Drop)
-            .express(true)
+        self.action_pub
+            .put(protocol::encode_round(&msg))
             .await
             .map_err(zerr)?;
         update_view(&self.shared, agent, &self.probe);

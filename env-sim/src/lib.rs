@@ -48,6 +48,9 @@ pub struct PlantOptions {
     pub http: Option<SocketAddr>,
     /// Stop after this many rounds (none: run until shutdown).
     pub rounds: Option<u64>,
+    /// A session shared by every role of an embedded run (then `net` is unused and the
+    /// session is left open at the end); none: open one from `net`.
+    pub shared_session: Option<zenoh::Session>,
 }
 
 /// Why the plant stopped with an error.
@@ -259,9 +262,15 @@ pub async fn run(
         ),
         None => None,
     };
-    let session = zenoh::open(protocol::zenoh_config(&opts.net)?)
-        .await
-        .map_err(zerr)?;
+    let (session, owned) = match &opts.shared_session {
+        Some(s) => (s.clone(), false),
+        None => (
+            zenoh::open(protocol::zenoh_config(&opts.net)?)
+                .await
+                .map_err(zerr)?,
+            true,
+        ),
+    };
     let spec_json = serde_json::to_vec(&spec).expect("spec serialises");
     let spec_key = keys.spec();
     let reply_key = spec_key.clone();
@@ -382,7 +391,7 @@ pub async fn run(
             break;
         }
         tokio::select! {
-            () = &mut shutdown => return finish(&shared, &session, http, &ckpt_path, round, &plant, (reward_sum, reward_rounds)).await,
+            () = &mut shutdown => return finish(&shared, owned.then_some(&session), http, &ckpt_path, round, &plant, (reward_sum, reward_rounds)).await,
             _ = tokio::time::timeout_at(start_deadline, shared.ready_notify.notified()) => {}
         }
     }
@@ -393,26 +402,31 @@ pub async fn run(
     let mut rounds_run = 0u64;
     let mut last_log = Instant::now();
     let run_started = Instant::now();
-    let publish = |key: String, payload: Vec<u8>| {
+    // Publishers are declared once: zenoh then resolves each key and caches its routes
+    // once, instead of on every put (route lookup was the top entry of the round's profile).
+    let declare = |key: String| {
         session
-            .put(key, payload)
+            .declare_publisher(key)
             .congestion_control(zenoh::qos::CongestionControl::Drop)
             .express(true)
     };
+    let plant_pub = declare(keys.plant()).await.map_err(zerr)?;
+    let status_pub = declare(keys.plant_status()).await.map_err(zerr)?;
+    let mut reward_pubs = Vec::with_capacity(n);
+    for i in 0..n {
+        reward_pubs.push(declare(keys.reward(i)).await.map_err(zerr)?);
+    }
     // Ask for the first actions of this incarnation.
     shared.round_now.store(round, Ordering::Release);
     shared.actions.lock().expect("actions lock").clear();
-    publish(
-        keys.plant(),
-        protocol::encode(&PlantMsg::Prompt {
+    plant_pub
+        .put(protocol::encode_round(&PlantMsg::Prompt {
             v: PROTOCOL_VERSION,
             round,
             s: plant.state(),
-        }),
-    )
-    .await
-    .map_err(zerr)?;
-    let status_key = keys.plant_status();
+        }))
+        .await
+        .map_err(zerr)?;
     loop {
         // Paused: hold before collecting the next round; say so every second.
         if shared.paused.load(Ordering::Acquire) {
@@ -423,11 +437,12 @@ pub async fn run(
                 if !shared.paused.load(Ordering::Acquire) {
                     break;
                 }
-                publish(status_key.clone(), protocol::encode(&shared.status()))
+                status_pub
+                    .put(protocol::encode(&shared.status()))
                     .await
                     .map_err(zerr)?;
                 tokio::select! {
-                    () = &mut shutdown => return finish(&shared, &session, http, &ckpt_path, round, &plant, (reward_sum, reward_rounds)).await,
+                    () = &mut shutdown => return finish(&shared, owned.then_some(&session), http, &ckpt_path, round, &plant, (reward_sum, reward_rounds)).await,
                     _ = tokio::time::timeout(Duration::from_secs(1), resumed) => {}
                 }
             }
@@ -450,7 +465,7 @@ pub async fn run(
                 break;
             }
             tokio::select! {
-                () = &mut shutdown => return finish(&shared, &session, http, &ckpt_path, round, &plant, (reward_sum, reward_rounds)).await,
+                () = &mut shutdown => return finish(&shared, owned.then_some(&session), http, &ckpt_path, round, &plant, (reward_sum, reward_rounds)).await,
                 r = tokio::time::timeout_at(deadline, notified) => if r.is_err() { break },
             }
         }
@@ -476,17 +491,15 @@ pub async fn run(
         // The next round's actions may arrive as soon as Step is out: open the window first.
         shared.round_now.store(round + 1, Ordering::Release);
         for (i, r) in out.rewards.iter().enumerate() {
-            publish(
-                keys.reward(i),
-                protocol::encode(&RewardMsg {
+            reward_pubs[i]
+                .put(protocol::encode_round(&RewardMsg {
                     v: PROTOCOL_VERSION,
                     round,
                     agent: i,
                     reward: *r,
-                }),
-            )
-            .await
-            .map_err(zerr)?;
+                }))
+                .await
+                .map_err(zerr)?;
         }
         let step = PlantMsg::Step {
             v: PROTOCOL_VERSION,
@@ -497,7 +510,8 @@ pub async fn run(
             s_next: out.s_next,
             missing: missing.clone(),
         };
-        publish(keys.plant(), protocol::encode(&step))
+        plant_pub
+            .put(protocol::encode_round(&step))
             .await
             .map_err(zerr)?;
         rounds_run += 1;
@@ -540,7 +554,8 @@ pub async fn run(
             }
         }
         round += 1;
-        publish(status_key.clone(), protocol::encode(&shared.status()))
+        status_pub
+            .put(protocol::encode(&shared.status()))
             .await
             .map_err(zerr)?;
         if last_log.elapsed() >= Duration::from_secs(1) {
@@ -570,7 +585,7 @@ pub async fn run(
             info!(round, rounds_run, "plant finished its rounds");
             return finish(
                 &shared,
-                &session,
+                owned.then_some(&session),
                 http,
                 &ckpt_path,
                 round,
@@ -582,7 +597,7 @@ pub async fn run(
         if !period.is_zero() {
             let next = round_started + period;
             tokio::select! {
-                () = &mut shutdown => return finish(&shared, &session, http, &ckpt_path, round, &plant, (reward_sum, reward_rounds)).await,
+                () = &mut shutdown => return finish(&shared, owned.then_some(&session), http, &ckpt_path, round, &plant, (reward_sum, reward_rounds)).await,
                 () = tokio::time::sleep_until(next.into()) => {}
             }
         }
@@ -622,7 +637,7 @@ async fn track(
 
 async fn finish(
     shared: &Shared,
-    session: &zenoh::Session,
+    session: Option<&zenoh::Session>,
     http: Option<tokio::task::JoinHandle<()>>,
     ckpt_path: &std::path::Path,
     round: u64,
@@ -644,6 +659,9 @@ async fn finish(
         h.abort();
     }
     let view = shared.view();
-    session.close().await.map_err(zerr)?;
+    // A shared session belongs to the embedded run, which closes it.
+    if let Some(session) = session {
+        session.close().await.map_err(zerr)?;
+    }
     Ok(view)
 }

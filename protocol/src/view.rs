@@ -60,6 +60,9 @@ pub struct Counters {
     pub rounds: u64,
     /// Gossip messages sent.
     pub gossip_sent: u64,
+    /// Gossip payload bytes sent (all edges).
+    #[serde(default)]
+    pub gossip_bytes_sent: u64,
     /// Gossip messages accepted by the decoder.
     pub gossip_received: u64,
     /// Rejections by reason (gossip, plant, reward).
