@@ -428,6 +428,7 @@ pub fn plant(args: PlantArgs) -> Result<ExitCode> {
         data_dir: args.data_dir,
         http: args.http,
         rounds: args.rounds,
+        shared_session: None,
     };
     let view = runtime()?
         .block_on(env_sim::run(opts, shutdown_signal()))
@@ -452,6 +453,7 @@ pub fn agent(args: AgentArgs) -> Result<ExitCode> {
         data_dir: args.data_dir,
         http: args.http,
         spec_timeout: Duration::from_secs(args.spec_timeout_s),
+        shared_session: None,
     };
     let view = runtime()?
         .block_on(agent_daemon::run(opts, shutdown_signal()))
@@ -490,6 +492,21 @@ pub struct UpArgs {
     /// Run without the dashboard.
     #[arg(long)]
     no_dashboard: bool,
+    /// Embedded mode: `per-role` gives every role its own zenoh session over TCP
+    /// loopback (the real network path, each reachable at its own endpoint); `shared`
+    /// puts every role on one session (in-process delivery, no TCP between roles; only
+    /// the plant's endpoint listens, so outside tools dial that one).
+    #[arg(long, value_enum, default_value_t = Sessions::PerRole)]
+    sessions: Sessions,
+}
+
+/// How the roles of an embedded run reach zenoh.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Sessions {
+    /// One session per role, TCP over loopback between them.
+    PerRole,
+    /// One session for every role of the process.
+    Shared,
 }
 
 /// Endpoints and ports of a loopback deployment.
@@ -646,8 +663,10 @@ pub fn up(args: UpArgs) -> Result<ExitCode> {
 
 /// Runs the plant and every agent in this process (one zenoh session each) until the
 /// plant finishes its rounds or `stop` resolves; returns the final views.
+#[allow(clippy::too_many_arguments)]
 pub async fn run_embedded(
     spec: RunSpec,
+    sessions: Sessions,
     l: &Layout,
     data_dir: &Path,
     rounds: Option<u64>,
@@ -658,6 +677,30 @@ pub async fn run_embedded(
     Result<env_sim::PlantView>,
     Vec<Result<agent_daemon::AgentView>>,
 ) {
+    let shared = match sessions {
+        Sessions::PerRole => None,
+        Sessions::Shared => {
+            let net = NetOptions {
+                listen: vec![l.plant_listen.clone()],
+                ..NetOptions::default()
+            };
+            let opened = match protocol::zenoh_config(&net) {
+                Ok(c) => protocol::zenoh::open(c)
+                    .await
+                    .map_err(|e| anyhow::anyhow!("zenoh: {e}")),
+                Err(e) => Err(e.into()),
+            };
+            match opened {
+                Ok(s) => Some(s),
+                Err(e) => {
+                    return (
+                        Err(e.context("the embedded run's shared session")),
+                        Vec::new(),
+                    );
+                }
+            }
+        }
+    };
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
         let _ = rx.wait_for(|s| *s).await;
@@ -675,6 +718,7 @@ pub async fn run_embedded(
             data_dir: data_dir.to_owned(),
             http: http.then_some(l.agent_http[i]),
             spec_timeout: Duration::from_secs(60),
+            shared_session: shared.clone(),
         };
         agents.push(tokio::spawn(agent_daemon::run(
             opts,
@@ -690,9 +734,13 @@ pub async fn run_embedded(
         data_dir: data_dir.to_owned(),
         http: http.then_some(l.plant_http),
         rounds,
+        shared_session: shared.clone(),
     };
     let plant = tokio::spawn(env_sim::run(plant_opts, stopped(stop_rx.clone())));
-    let dash = dashboard.map(|opts| tokio::spawn(dashboard::run(opts, stopped(stop_rx.clone()))));
+    let dash = dashboard.map(|mut opts| {
+        opts.shared_session = shared.clone();
+        tokio::spawn(dashboard::run(opts, stopped(stop_rx.clone())))
+    });
     tokio::pin!(plant);
     tokio::pin!(stop);
     let plant_result = tokio::select! {
@@ -722,6 +770,11 @@ pub async fn run_embedded(
             Err(e) => Err(anyhow::anyhow!("agent {i} task: {e}")),
         });
     }
+    if let Some(s) = shared
+        && let Err(e) = s.close().await
+    {
+        eprintln!("error: closing the shared session: {e}");
+    }
     (plant_view, views)
 }
 
@@ -733,6 +786,7 @@ fn up_embedded(
 ) -> Result<ExitCode> {
     let (plant, agents) = runtime()?.block_on(run_embedded(
         spec,
+        args.sessions,
         l,
         &args.data_dir,
         args.rounds,
@@ -900,6 +954,67 @@ mod tests {
     struct P {
         #[command(flatten)]
         s: SpecArgs,
+    }
+
+    /// One shared session must not change a single bit: the embedded run with every role
+    /// on one session ends where the simulator does, agent by agent.
+    #[test]
+    fn a_shared_session_run_equals_the_simulator() {
+        let a =
+            P::try_parse_from(["x", "--run", "shared", "--n", "4", "--topology", "full"]).unwrap();
+        let spec = a.s.spec().unwrap();
+        let cfg = spec.config.clone();
+        let l = Layout {
+            plant_listen: "tcp/127.0.0.1:0".into(),
+            agent_listen: vec![String::new(); 4],
+            agent_connect: vec![Vec::new(); 4],
+            plant_http: SocketAddr::from(([127, 0, 0, 1], 0)),
+            agent_http: vec![SocketAddr::from(([127, 0, 0, 1], 0)); 4],
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let (plant, agents) = runtime().unwrap().block_on(run_embedded(
+            spec,
+            Sessions::Shared,
+            &l,
+            dir.path(),
+            Some(300),
+            false,
+            None,
+            std::future::pending(),
+        ));
+        let plant = plant.unwrap();
+        assert_eq!(plant.rounds_run, 300);
+        let views: Vec<_> = agents.into_iter().map(|v| v.unwrap()).collect();
+        let mut sim = marl_core::NetworkedSim::new(marl_core::Model::new(cfg).unwrap());
+        let mut checked = [false; 4];
+        for _ in 0..300 {
+            sim.step().unwrap();
+            for (i, agent) in sim.agents().iter().enumerate() {
+                if agent.steps() == views[i].steps && !checked[i] {
+                    let bits = |xs: &mut dyn Iterator<Item = f64>| {
+                        xs.map(f64::to_bits).collect::<Vec<_>>()
+                    };
+                    assert_eq!(
+                        bits(&mut views[i].theta.iter().copied()),
+                        bits(&mut agent.theta().iter().copied()),
+                        "agent {i} theta"
+                    );
+                    assert_eq!(
+                        bits(&mut views[i].w.iter().copied()),
+                        bits(&mut agent.w().iter().copied()),
+                        "agent {i} w"
+                    );
+                    assert_eq!(views[i].mu.to_bits(), agent.mu().to_bits(), "agent {i} mu");
+                    checked[i] = true;
+                }
+            }
+        }
+        assert!(
+            views.iter().all(|v| v.steps >= 290),
+            "steps {:?}",
+            views.iter().map(|v| v.steps).collect::<Vec<_>>()
+        );
+        assert_eq!(checked, [true; 4], "every agent compared");
     }
 
     #[test]

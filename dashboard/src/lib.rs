@@ -48,6 +48,9 @@ pub struct DashboardOptions {
     pub poll_every: Duration,
     /// Period of the history sampler.
     pub sample_every: Duration,
+    /// A session shared by every role of an embedded run (then `net` is unused and the
+    /// session is left open at the end); none: open one from `net`.
+    pub shared_session: Option<protocol::zenoh::Session>,
 }
 
 impl DashboardOptions {
@@ -64,6 +67,7 @@ impl DashboardOptions {
             state_timeout: Duration::from_secs(1),
             poll_every: Duration::from_secs(1),
             sample_every: Duration::from_millis(250),
+            shared_session: None,
         }
     }
 }
@@ -124,15 +128,23 @@ pub async fn run(
             addr: opts.http,
             source,
         })?;
-    let session = protocol::zenoh::open(protocol::zenoh_config(&opts.net)?)
-        .await
-        .map_err(zerr)?;
+    let (session, owned) = match &opts.shared_session {
+        Some(s) => (s.clone(), false),
+        None => (
+            protocol::zenoh::open(protocol::zenoh_config(&opts.net)?)
+                .await
+                .map_err(zerr)?,
+            true,
+        ),
+    };
     info!(run = %opts.run, "dashboard waiting for the plant's run spec");
     let mut shutdown = Box::pin(shutdown);
     let spec = tokio::select! {
         s = protocol::fetch_spec(&session, &keys, opts.spec_timeout) => s?,
         () = &mut shutdown => {
-            session.close().await.map_err(zerr)?;
+            if owned {
+                session.close().await.map_err(zerr)?;
+            }
             return Ok(());
         }
     };
@@ -172,7 +184,9 @@ pub async fn run(
     sampler.abort();
     // One last sample so the newest curve point is on disk.
     write_samples(&hub).await;
-    session.close().await.map_err(zerr)?;
+    if owned {
+        session.close().await.map_err(zerr)?;
+    }
     served.map_err(|source| DashboardError::Http {
         addr: opts.http,
         source,
