@@ -5,6 +5,12 @@
 //! (= plant→agents hop + agent round + agents→plant hop), the agent's round from
 //! observation to action `P`, of which the gossip phase `G`. So `W − P` is the two
 //! plant hops, and `T = 1 / (rounds/s)` the whole round.
+//!
+//! Memory: in embedded mode, the process's RSS sampled every 50 ms during the run, less
+//! its RSS just before, over N (and the peak over N, an upper bound: it includes the
+//! plant and whatever the allocator kept from earlier runs); in multi-process mode, each
+//! agent process's own peak (`VmHWM`). Bytes: every agent counts the gossip payload bytes
+//! it sends.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -21,11 +27,24 @@ use crate::roles::{self, Layout};
 #[derive(Debug, Args)]
 pub struct BenchNetArgs {
     /// Agent counts for the embedded runs.
-    #[arg(long, value_delimiter = ',', default_value = "5,20,50")]
+    #[arg(long, value_delimiter = ',', default_value = "5,20,50,100")]
     n: Vec<usize>,
-    /// Agents of the multi-process run (0: skip it).
-    #[arg(long, default_value_t = 8)]
-    processes_n: usize,
+    /// Session layouts of the embedded runs (`per-role`: TCP loopback between roles;
+    /// `shared`: one session, in-process delivery).
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "per-role,shared"
+    )]
+    sessions: Vec<roles::Sessions>,
+    /// Largest N of the per-role embedded runs: N(N-1)/2 TCP sessions in one process; at
+    /// N = 100 (4,950 of them) agents did not even fetch the spec within 60 s here.
+    #[arg(long, default_value_t = 50)]
+    per_role_max_n: usize,
+    /// Agent counts of the multi-process runs (empty or 0: none).
+    #[arg(long, value_delimiter = ',', default_value = "8,20")]
+    processes_n: Vec<usize>,
     /// Rounds per run.
     #[arg(long, default_value_t = 1000)]
     rounds: u64,
@@ -45,6 +64,56 @@ struct Row {
     wait_ms: f64,
     agent_ms: f64,
     gossip_ms: f64,
+    /// Resident memory per agent, MB (see the module doc), and an upper bound.
+    rss_mb: f64,
+    rss_upper_mb: f64,
+    gossip_bytes: f64,
+}
+
+/// `VmRSS` or `VmHWM` of a process, MB (Linux `/proc`; 0 where unavailable).
+fn proc_mem_mb(pid: &str, field: &str) -> f64 {
+    std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with(field))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|kb| kb.parse::<f64>().ok())
+        })
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+/// Samples this process's RSS every 50 ms until dropped; `peak()` is the maximum seen.
+struct RssSampler {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<f64>>,
+}
+
+impl RssSampler {
+    fn start() -> Self {
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let s = stop.clone();
+        let thread = std::thread::spawn(move || {
+            let mut peak = 0.0f64;
+            while !s.load(std::sync::atomic::Ordering::Relaxed) {
+                peak = peak.max(proc_mem_mb("self", "VmRSS:"));
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            peak
+        });
+        Self {
+            stop,
+            thread: Some(thread),
+        }
+    }
+
+    fn peak(mut self) -> f64 {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        self.thread
+            .take()
+            .and_then(|t| t.join().ok())
+            .unwrap_or(0.0)
+    }
 }
 
 fn spec_for(n: usize) -> Result<protocol::RunSpec> {
@@ -83,6 +152,11 @@ fn row(
         wait_ms: plant.wait_ms_sum / plant.rounds_run.max(1) as f64,
         agent_ms: mean(&|a| a.counters.round_ms_sum / a.counters.timed_rounds.max(1) as f64),
         gossip_ms: mean(&|a| a.counters.gossip_ms_sum / a.counters.timed_rounds.max(1) as f64),
+        rss_mb: 0.0,
+        rss_upper_mb: 0.0,
+        gossip_bytes: mean(&|a| {
+            a.counters.gossip_bytes_sent as f64 / a.counters.rounds.max(1) as f64
+        }),
     }
 }
 
@@ -194,6 +268,11 @@ fn processes_run(n: usize, rounds: u64, l: &Layout, dir: &std::path::Path) -> Re
         .stdout(out("plant.out")?)
         .stderr(out("plant.log")?)
         .status()?;
+    // Each agent's own peak resident memory, read while it still runs.
+    let rss: Vec<f64> = agents
+        .iter()
+        .map(|a| proc_mem_mb(&a.id().to_string(), "VmHWM:"))
+        .collect();
     for a in &agents {
         let _ = std::process::Command::new("kill")
             .args(["-TERM", &a.id().to_string()])
@@ -216,7 +295,10 @@ fn processes_run(n: usize, rounds: u64, l: &Layout, dir: &std::path::Path) -> Re
     let views: Vec<agent_daemon::AgentView> = (0..n)
         .map(|i| Ok(serde_json::from_str(&last(&format!("agent{i}.out"))?)?))
         .collect::<Result<_>>()?;
-    Ok(row("multi-process", n, &plant, &views))
+    let mut r = row("multi-process", n, &plant, &views);
+    r.rss_mb = rss.iter().sum::<f64>() / n as f64;
+    r.rss_upper_mb = rss.iter().copied().fold(0.0, f64::max);
+    Ok(r)
 }
 
 /// Runs the benchmark and prints the table.
@@ -232,30 +314,50 @@ pub fn run(args: BenchNetArgs) -> Result<ExitCode> {
     );
     let mut rows = Vec::new();
     for &n in &args.n {
-        let spec = spec_for(n)?;
-        let l = roles::layout(n, args.base_port + 10, args.base_port + 2000)?;
-        let dir = scratch_dir(&format!("e{n}"))?;
-        let (plant, agents) = rt.block_on(roles::run_embedded(
-            spec,
-            &l,
-            &dir,
-            Some(args.rounds),
-            false,
-            None,
-            std::future::pending(),
-        ));
-        let plant = plant?;
-        let agents: Vec<_> = agents.into_iter().collect::<Result<_>>()?;
-        rows.push(row("embedded", n, &plant, &agents));
-        let _ = std::fs::remove_dir_all(&dir);
-        eprintln!("embedded N = {n}: done");
+        for &sessions in &args.sessions {
+            if sessions == roles::Sessions::PerRole && n > args.per_role_max_n {
+                eprintln!(
+                    "embedded, session per role, N = {n}: skipped (--per-role-max-n {})",
+                    args.per_role_max_n
+                );
+                continue;
+            }
+            let spec = spec_for(n)?;
+            let l = roles::layout(n, args.base_port + 10, args.base_port + 2000)?;
+            let dir = scratch_dir(&format!("e{n}"))?;
+            let before = proc_mem_mb("self", "VmRSS:");
+            let sampler = RssSampler::start();
+            let (plant, agents) = rt.block_on(roles::run_embedded(
+                spec,
+                sessions,
+                &l,
+                &dir,
+                Some(args.rounds),
+                false,
+                None,
+                std::future::pending(),
+            ));
+            let peak = sampler.peak();
+            let plant = plant?;
+            let agents: Vec<_> = agents.into_iter().collect::<Result<_>>()?;
+            let mode = match sessions {
+                roles::Sessions::PerRole => "embedded, session per role",
+                roles::Sessions::Shared => "embedded, one shared session",
+            };
+            let mut r = row(mode, n, &plant, &agents);
+            r.rss_mb = (peak - before).max(0.0) / n as f64;
+            r.rss_upper_mb = peak / n as f64;
+            rows.push(r);
+            let _ = std::fs::remove_dir_all(&dir);
+            eprintln!("{mode}, N = {n}: done");
+        }
     }
-    if args.processes_n > 0 {
-        let n = args.processes_n;
+    for &n in args.processes_n.iter().filter(|&&n| n > 0) {
         let l = roles::layout(n, args.base_port + 500, args.base_port + 3000)?;
-        let dir = scratch_dir("p")?;
+        let dir = scratch_dir(&format!("p{n}"))?;
         rows.push(processes_run(n, args.rounds, &l, &dir)?);
         let _ = std::fs::remove_dir_all(&dir);
+        eprintln!("multi-process N = {n}: done");
     }
     let floor = p50 / 2.0;
     println!(
@@ -276,6 +378,19 @@ pub fn run(args: BenchNetArgs) -> Result<ExitCode> {
             r.gossip_ms,
             r.wait_ms - r.agent_ms,
             t / (3.0 * floor)
+        );
+    }
+    println!("\n| mode | N | RSS per agent (MB) | bound (MB) | gossip bytes per agent per round |");
+    println!("|---|---|---|---|---|");
+    for r in &rows {
+        let bound = if r.mode.starts_with("embedded") {
+            "peak / N"
+        } else {
+            "max"
+        };
+        println!(
+            "| {} | {} | {:.2} | {:.2} ({bound}) | {:.0} |",
+            r.mode, r.n, r.rss_mb, r.rss_upper_mb, r.gossip_bytes
         );
     }
     Ok(ExitCode::SUCCESS)
