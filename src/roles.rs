@@ -9,7 +9,9 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use marl_core::config::{ActorKind, CriticPreset, RewardSign, RunConfig, TopologySpec, WeightRule};
+use marl_core::config::{
+    ActorKind, CriticPreset, MixRule, RewardSign, RunConfig, TopologySpec, WeightRule,
+};
 use protocol::{NetOptions, PROTOCOL_VERSION, RunSpec, Timing};
 use tracing::info;
 
@@ -66,6 +68,10 @@ pub struct SpecArgs {
     /// Consensus weights: uniform or metropolis.
     #[arg(long, default_value = "uniform")]
     weights: WeightRule,
+    /// Combination of the heard critics: weighted (the paper's), trimmed:F or median
+    /// (robust against F misbehaving neighbours; needs 2F + 1 neighbours, see SECURITY.md).
+    #[arg(long, default_value = "weighted")]
+    mixing: MixRule,
     /// Intended graph: random, full, ring or `0-1,1-2,...`.
     #[arg(long, default_value = "random")]
     topology: TopologySpec,
@@ -95,13 +101,14 @@ pub struct SpecArgs {
 impl SpecArgs {
     /// These flags as command-line arguments (to start a `netmarl plant` with them).
     pub fn to_args(&self) -> Vec<String> {
-        let pairs: [(&str, String); 14] = [
+        let pairs: [(&str, String); 15] = [
             ("--run", self.run.clone()),
             ("--n", self.n.to_string()),
             ("--seed", self.seed.to_string()),
             ("--critic", self.critic.to_string()),
             ("--actor", self.actor.to_string()),
             ("--weights", self.weights.to_string()),
+            ("--mixing", self.mixing.to_string()),
             ("--topology", self.topology.to_string()),
             ("--reward", self.reward.to_string()),
             ("--t0", self.t0.to_string()),
@@ -125,6 +132,7 @@ impl SpecArgs {
             critic: self.critic,
             actor: self.actor,
             weights: self.weights,
+            mixing: self.mixing,
             topology: self.topology.clone(),
             reward: self.reward,
             t0: self.t0,

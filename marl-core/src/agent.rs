@@ -18,7 +18,7 @@ use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::config::ActorKind;
+use crate::config::{ActorKind, MixRule};
 use crate::consensus::{self, Heard};
 use crate::critic::CriticPoint;
 use crate::env::POLICY_FEATURES;
@@ -444,16 +444,26 @@ impl Agent {
         }
         mean /= (used.len() + 1) as f64;
         let disagreement = (&pending.wt - &mean).norm();
-        self.w = consensus::mix(&row, |j| {
-            if j == me {
-                &pending.wt
-            } else {
-                used.iter()
-                    .find(|r| r.id == j)
-                    .map(|r| r.wt)
-                    .expect("row built from used")
+        self.w = match self.model.cfg.mixing {
+            MixRule::Weighted => consensus::mix(&row, |j| {
+                if j == me {
+                    &pending.wt
+                } else {
+                    used.iter()
+                        .find(|r| r.id == j)
+                        .map(|r| r.wt)
+                        .expect("row built from used")
+                }
+            }),
+            MixRule::Trimmed(f) => {
+                let others: Vec<&DVector<f64>> = used.iter().map(|r| r.wt).collect();
+                consensus::trimmed_mean(&pending.wt, &others, f)
             }
-        });
+            MixRule::Median => {
+                let others: Vec<&DVector<f64>> = used.iter().map(|r| r.wt).collect();
+                consensus::median(&pending.wt, &others)
+            }
+        };
         Some(MixReport {
             weights: row,
             missing,

@@ -67,6 +67,58 @@ pub enum WeightRule {
     Metropolis,
 }
 
+/// How an agent combines its own `wt` with the ones it heard (DESIGN.md §5).
+///
+/// `weighted` is the paper's (8) with the [`WeightRule`]. The robust rules work per
+/// coordinate over the m + 1 values (its own and the m heard): `trimmed:F` drops the F
+/// largest and the F smallest and averages the rest; `median` takes the median. They bound
+/// what F misbehaving neighbours can do to an honest agent only if it hears at least 2F + 1
+/// others every round, and keep the honest agents in agreement only on a graph that is
+/// (2F + 1)-robust (a full graph of N >= 3F + 1 is; a ring is not). With fewer than
+/// 2F + 1 heard, `trimmed:F` keeps the agent's own `wt` for that round.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MixRule {
+    /// The weight rule's convex combination, (8).
+    #[default]
+    Weighted,
+    /// Coordinate-wise trimmed mean dropping F from each end.
+    Trimmed(usize),
+    /// Coordinate-wise median.
+    Median,
+}
+
+impl fmt::Display for MixRule {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Weighted => f.write_str("weighted"),
+            Self::Trimmed(k) => write!(f, "trimmed:{k}"),
+            Self::Median => f.write_str("median"),
+        }
+    }
+}
+
+impl FromStr for MixRule {
+    type Err = ConfigError;
+    /// `weighted`, `median`, or `trimmed:F`.
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let unknown = || ConfigError::UnknownName {
+            what: "mixing rule",
+            got: s.to_owned(),
+            expected: "weighted, trimmed:F, median".to_owned(),
+        };
+        match s {
+            "weighted" => Ok(Self::Weighted),
+            "median" => Ok(Self::Median),
+            _ => s
+                .strip_prefix("trimmed:")
+                .and_then(|f| f.parse().ok())
+                .map(Self::Trimmed)
+                .ok_or_else(unknown),
+        }
+    }
+}
+
 /// The intended communication graph.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -183,6 +235,9 @@ pub struct RunConfig {
     pub actor: ActorKind,
     /// Consensus weight rule.
     pub weights: WeightRule,
+    /// How the heard critics are combined (robust rules against misbehaving neighbours).
+    #[serde(default)]
+    pub mixing: MixRule,
     /// Intended communication graph.
     pub topology: TopologySpec,
     /// Stepsize offset: `beta_t = (t + t0)^-x`; `t0 = 1` is the paper's literal schedule.
@@ -206,6 +261,7 @@ impl Default for RunConfig {
             critic: CriticPreset::Compat,
             actor: ActorKind::Epg,
             weights: WeightRule::Uniform,
+            mixing: MixRule::Weighted,
             topology: TopologySpec::Random,
             t0: 1000.0,
             critic_exponent: 0.65,
@@ -314,6 +370,14 @@ impl RunConfig {
         }
         if self.actor == ActorKind::Natural && self.critic != CriticPreset::Compat {
             return Err(ConfigError::NaturalNeedsCompat);
+        }
+        if let MixRule::Trimmed(f) = self.mixing {
+            range(
+                "mixing trim F",
+                f as f64,
+                f >= 1 && 2 * f < self.n,
+                "1 <= F and 2F < n",
+            )?;
         }
         Ok(())
     }

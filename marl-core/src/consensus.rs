@@ -73,6 +73,43 @@ pub fn mix<'a>(
     out
 }
 
+/// Coordinate-wise trimmed mean of `own` and `others`: per coordinate the `f` largest and
+/// `f` smallest of the `m + 1` values are dropped and the rest averaged. With
+/// `m + 1 < 2f + 1` nothing can be trimmed safely and `own` is returned.
+pub fn trimmed_mean(own: &DVector<f64>, others: &[&DVector<f64>], f: usize) -> DVector<f64> {
+    let m = others.len() + 1;
+    if m < 2 * f + 1 {
+        return own.clone();
+    }
+    let mut column = Vec::with_capacity(m);
+    DVector::from_fn(own.len(), |c, _| {
+        column.clear();
+        column.push(own[c]);
+        column.extend(others.iter().map(|w| w[c]));
+        column.sort_unstable_by(f64::total_cmp);
+        let kept = &column[f..m - f];
+        kept.iter().sum::<f64>() / kept.len() as f64
+    })
+}
+
+/// Coordinate-wise median of `own` and `others` (the mean of the two middle values for an
+/// even count).
+pub fn median(own: &DVector<f64>, others: &[&DVector<f64>]) -> DVector<f64> {
+    let m = others.len() + 1;
+    let mut column = Vec::with_capacity(m);
+    DVector::from_fn(own.len(), |c, _| {
+        column.clear();
+        column.push(own[c]);
+        column.extend(others.iter().map(|w| w[c]));
+        column.sort_unstable_by(f64::total_cmp);
+        if m % 2 == 1 {
+            column[m / 2]
+        } else {
+            0.5 * (column[m / 2 - 1] + column[m / 2])
+        }
+    })
+}
+
 /// Disagreement `sqrt(1/N * sum_i ||w_i - mean w||^2)` (CHAOS.md) and `max_i ||w_i - mean w||`.
 pub fn disagreement(ws: &[&DVector<f64>]) -> (f64, f64) {
     let n = ws.len() as f64;

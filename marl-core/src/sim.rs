@@ -7,6 +7,7 @@
 use std::collections::BTreeSet;
 use std::sync::Arc;
 
+use nalgebra::DVector;
 use rand::Rng;
 
 use crate::agent::{Action, Agent, AgentError, Gossip, MixReport, Observation, Received};
@@ -20,6 +21,8 @@ use crate::rng::{self, Stream, StreamRng};
 #[derive(Clone, Debug)]
 pub struct SimNetwork {
     cuts: BTreeSet<(usize, usize)>,
+    /// Misbehaving senders: agent -> factor its gossip is multiplied by before delivery.
+    forged: std::collections::BTreeMap<usize, f64>,
     groups: Option<Vec<usize>>,
     drop_probability: f64,
     rng: StreamRng,
@@ -29,6 +32,7 @@ impl SimNetwork {
     fn new(seed: u64) -> Self {
         Self {
             cuts: BTreeSet::new(),
+            forged: std::collections::BTreeMap::new(),
             groups: None,
             drop_probability: 0.0,
             rng: rng::stream(seed, Stream::Network),
@@ -60,6 +64,16 @@ impl SimNetwork {
     pub fn set_drop_probability(&mut self, p: f64) {
         assert!((0.0..=1.0).contains(&p), "a probability");
         self.drop_probability = p;
+    }
+
+    /// Makes agent `i` misbehave: every neighbour receives `factor × wt_i` instead of its
+    /// `wt_i` (e.g. `-10.0`: large and sign-flipped); `None` makes it honest again. Its
+    /// own learning is untouched. Not cleared by [`Self::heal_all`].
+    pub fn set_forged(&mut self, i: usize, factor: Option<f64>) {
+        match factor {
+            Some(f) => self.forged.insert(i, f),
+            None => self.forged.remove(&i),
+        };
     }
 
     /// Removes every cut, partition and loss.
@@ -162,6 +176,14 @@ impl NetworkedSim {
             .zip(&out.rewards)
             .map(|(agent, r)| agent.observe(&obs, *r, point.clone(), &graph))
             .collect::<Result<_, _>>()?;
+        let forged: Vec<Option<DVector<f64>>> = gossip
+            .iter()
+            .enumerate()
+            .map(|(j, g)| {
+                let f = self.network.forged.get(&j)?;
+                g.as_ref().map(|g| &g.wt * *f)
+            })
+            .collect();
         let (mut delivered, mut lost) = (0, 0);
         self.last_mix.clear();
         for i in 0..self.agents.len() {
@@ -174,7 +196,7 @@ impl NetworkedSim {
                             id: j,
                             round: g.round,
                             degree: g.degree,
-                            wt: &g.wt,
+                            wt: forged[j].as_ref().unwrap_or(&g.wt),
                         });
                     } else {
                         lost += 1;
