@@ -1,5 +1,6 @@
 //! The network contract of netmarl, owned here and nowhere else: key expressions under a
-//! run prefix, serde wire types (JSON, so any zenoh client can read them), the protocol
+//! run prefix, serde wire types (the per-round messages in postcard, a documented compact
+//! binary format; everything else JSON, so any zenoh client can read them), the protocol
 //! version, one validating decode path with rejections counted by reason, and the zenoh
 //! configuration every process is built from.
 
