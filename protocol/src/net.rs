@@ -81,6 +81,19 @@ pub fn zenoh_config(opts: &NetOptions) -> Result<zenoh::Config, NetError> {
         "connect/retry",
         "{period_init_ms: 100, period_max_ms: 500, period_increase_factor: 2}",
     )?;
+    // Per-round messages are express and droppable (a cut link must not stall the sender),
+    // so each takes a batch of its link's queue. zenoh's defaults (2 batches, drop after
+    // waiting 1 ms for one) dropped a plant or agent message when the sender's TX thread
+    // was starved for over a millisecond (CI: one missing action in a fault-free run while
+    // the machine was busy, costing a full action deadline). 16 batches (the maximum,
+    // allocated lazily) and 20 ms keep a busy host lossless; a cut link still drops after
+    // 20 ms per message until its lease expires.
+    set(&mut c, "transport/link/tx/queue/size/data", "16")?;
+    set(
+        &mut c,
+        "transport/link/tx/queue/congestion_control/drop/wait_before_drop",
+        "20000",
+    )?;
     // Nothing legitimate is near this size; the 1 GiB default invites memory exhaustion.
     set(&mut c, "transport/link/rx/max_message_size", "1048576")?;
     set(
