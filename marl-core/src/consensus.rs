@@ -73,6 +73,22 @@ pub fn mix<'a>(
     out
 }
 
+/// Applies `reduce` to each coordinate's values of `own` and `others`, sorted ascending.
+fn per_coordinate(
+    own: &DVector<f64>,
+    others: &[&DVector<f64>],
+    mut reduce: impl FnMut(&[f64]) -> f64,
+) -> DVector<f64> {
+    let mut column = Vec::with_capacity(others.len() + 1);
+    DVector::from_fn(own.len(), |c, _| {
+        column.clear();
+        column.push(own[c]);
+        column.extend(others.iter().map(|w| w[c]));
+        column.sort_unstable_by(f64::total_cmp);
+        reduce(&column)
+    })
+}
+
 /// Coordinate-wise trimmed mean of `own` and `others`: per coordinate the `f` largest and
 /// `f` smallest of the `m + 1` values are dropped and the rest averaged. With
 /// `m + 1 < 2f + 1` nothing can be trimmed safely and `own` is returned.
@@ -81,13 +97,8 @@ pub fn trimmed_mean(own: &DVector<f64>, others: &[&DVector<f64>], f: usize) -> D
     if m < 2 * f + 1 {
         return own.clone();
     }
-    let mut column = Vec::with_capacity(m);
-    DVector::from_fn(own.len(), |c, _| {
-        column.clear();
-        column.push(own[c]);
-        column.extend(others.iter().map(|w| w[c]));
-        column.sort_unstable_by(f64::total_cmp);
-        let kept = &column[f..m - f];
+    per_coordinate(own, others, |sorted| {
+        let kept = &sorted[f..m - f];
         kept.iter().sum::<f64>() / kept.len() as f64
     })
 }
@@ -96,16 +107,11 @@ pub fn trimmed_mean(own: &DVector<f64>, others: &[&DVector<f64>], f: usize) -> D
 /// even count).
 pub fn median(own: &DVector<f64>, others: &[&DVector<f64>]) -> DVector<f64> {
     let m = others.len() + 1;
-    let mut column = Vec::with_capacity(m);
-    DVector::from_fn(own.len(), |c, _| {
-        column.clear();
-        column.push(own[c]);
-        column.extend(others.iter().map(|w| w[c]));
-        column.sort_unstable_by(f64::total_cmp);
+    per_coordinate(own, others, |sorted| {
         if m % 2 == 1 {
-            column[m / 2]
+            sorted[m / 2]
         } else {
-            0.5 * (column[m / 2 - 1] + column[m / 2])
+            0.5 * (sorted[m / 2 - 1] + sorted[m / 2])
         }
     })
 }

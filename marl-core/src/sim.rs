@@ -176,13 +176,12 @@ impl NetworkedSim {
             .zip(&out.rewards)
             .map(|(agent, r)| agent.observe(&obs, *r, point.clone(), &graph))
             .collect::<Result<_, _>>()?;
-        let forged: Vec<Option<DVector<f64>>> = gossip
+        // Forged copies only for misbehaving senders (none in a normal run: no allocation).
+        let forged: std::collections::BTreeMap<usize, DVector<f64>> = self
+            .network
+            .forged
             .iter()
-            .enumerate()
-            .map(|(j, g)| {
-                let f = self.network.forged.get(&j)?;
-                g.as_ref().map(|g| &g.wt * *f)
-            })
+            .filter_map(|(&j, &f)| Some((j, &gossip[j].as_ref()?.wt * f)))
             .collect();
         let (mut delivered, mut lost) = (0, 0);
         self.last_mix.clear();
@@ -196,7 +195,7 @@ impl NetworkedSim {
                             id: j,
                             round: g.round,
                             degree: g.degree,
-                            wt: forged[j].as_ref().unwrap_or(&g.wt),
+                            wt: forged.get(&j).unwrap_or(&g.wt),
                         });
                     } else {
                         lost += 1;
