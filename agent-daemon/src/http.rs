@@ -39,7 +39,7 @@ async fn state(State(sh): State<Arc<Shared>>) -> impl IntoResponse {
 }
 
 async fn metrics(State(sh): State<Arc<Shared>>) -> impl IntoResponse {
-    let (id, rounds, steps, sent, sent_bytes, received, resyncs, timeouts, degree) = {
+    let (id, rounds, steps, sent, sent_bytes, received, clipped, resyncs, timeouts, degree) = {
         let v = sh.view.lock().expect("view lock");
         (
             v.id,
@@ -48,6 +48,7 @@ async fn metrics(State(sh): State<Arc<Shared>>) -> impl IntoResponse {
             v.counters.gossip_sent,
             v.counters.gossip_bytes_sent,
             v.counters.gossip_received,
+            v.counters.clipped,
             v.counters.resyncs,
             v.counters.gossip_timeouts,
             v.degree,
@@ -88,6 +89,12 @@ async fn metrics(State(sh): State<Arc<Shared>>) -> impl IntoResponse {
         "netmarl_agent_gossip_received",
         "Gossip messages accepted",
         received,
+    );
+    counter(
+        &mut reg,
+        "netmarl_agent_clipped_vectors",
+        "Received critic vectors scaled down to the run's clip norm before mixing",
+        clipped,
     );
     counter(
         &mut reg,

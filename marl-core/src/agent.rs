@@ -87,6 +87,8 @@ pub struct MixReport {
     /// `||wt_i - mean(wt_j : j in N_i(t) and i)||`: this agent's distance to its
     /// neighbourhood before mixing (0 when it heard nobody).
     pub disagreement: f64,
+    /// Received vectors scaled down to the run's `clip_norm` before mixing.
+    pub clipped: usize,
 }
 
 /// Why the agent refused an event.
@@ -245,6 +247,8 @@ pub struct Agent {
     /// Local update awaiting consensus.
     pending: Option<Pending>,
     last_td: f64,
+    /// Received vectors clipped since this value was built (diagnostics, not state).
+    clipped: u64,
 }
 
 impl Agent {
@@ -265,6 +269,7 @@ impl Agent {
             prev: None,
             pending: None,
             last_td: 0.0,
+            clipped: 0,
         }
     }
 
@@ -438,9 +443,26 @@ impl Agent {
             .collect();
         let row = consensus::weights(self.model.cfg.weights, self.id, pending.degree, &heard);
         let me = self.id;
+        // Clipped copies only of the vectors over the cap (none in a normal run).
+        let clipped: Vec<(usize, DVector<f64>)> = match self.model.cfg.clip_norm {
+            Some(c) => used
+                .iter()
+                .filter_map(|r| {
+                    let norm = r.wt.norm();
+                    (norm > c).then(|| (r.id, r.wt * (c / norm)))
+                })
+                .collect(),
+            None => Vec::new(),
+        };
+        fn pick<'x>(clipped: &'x [(usize, DVector<f64>)], r: &Received<'x>) -> &'x DVector<f64> {
+            clipped
+                .iter()
+                .find(|(id, _)| *id == r.id)
+                .map_or(r.wt, |(_, v)| v)
+        }
         let mut mean = pending.wt.clone();
         for r in &used {
-            mean += r.wt;
+            mean += pick(&clipped, r);
         }
         mean /= (used.len() + 1) as f64;
         let disagreement = (&pending.wt - &mean).norm();
@@ -451,16 +473,16 @@ impl Agent {
                 } else {
                     used.iter()
                         .find(|r| r.id == j)
-                        .map(|r| r.wt)
+                        .map(|r| pick(&clipped, r))
                         .expect("row built from used")
                 }
             }),
             MixRule::Trimmed(f) => {
-                let others: Vec<&DVector<f64>> = used.iter().map(|r| r.wt).collect();
+                let others: Vec<&DVector<f64>> = used.iter().map(|r| pick(&clipped, r)).collect();
                 consensus::trimmed_mean(&pending.wt, &others, f)
             }
             MixRule::Median => {
-                let others: Vec<&DVector<f64>> = used.iter().map(|r| r.wt).collect();
+                let others: Vec<&DVector<f64>> = used.iter().map(|r| pick(&clipped, r)).collect();
                 consensus::median(&pending.wt, &others)
             }
         };
@@ -469,6 +491,10 @@ impl Agent {
             missing,
             ignored,
             disagreement,
+            clipped: {
+                self.clipped += clipped.len() as u64;
+                clipped.len()
+            },
         })
     }
 
@@ -500,6 +526,11 @@ impl Agent {
     /// Local average-reward estimate `mu_i`.
     pub fn mu(&self) -> f64 {
         self.mu
+    }
+    /// Received critic vectors scaled down to the run's `clip_norm` since this agent
+    /// value was built (not part of its checkpointed state).
+    pub fn clipped(&self) -> u64 {
+        self.clipped
     }
     /// Learning steps done.
     pub fn steps(&self) -> u64 {

@@ -238,6 +238,11 @@ pub struct RunConfig {
     /// How the heard critics are combined (robust rules against misbehaving neighbours).
     #[serde(default)]
     pub mixing: MixRule,
+    /// Norm cap on every received critic vector: a neighbour's `wt` with `||wt|| > c` is
+    /// scaled to norm `c` before mixing (counted in [`crate::agent::MixReport::clipped`]).
+    /// `None` (the default) mixes what arrives.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clip_norm: Option<f64>,
     /// Intended communication graph.
     pub topology: TopologySpec,
     /// Stepsize offset: `beta_t = (t + t0)^-x`; `t0 = 1` is the paper's literal schedule.
@@ -262,6 +267,7 @@ impl Default for RunConfig {
             actor: ActorKind::Epg,
             weights: WeightRule::Uniform,
             mixing: MixRule::Weighted,
+            clip_norm: None,
             topology: TopologySpec::Random,
             t0: 1000.0,
             critic_exponent: 0.65,
@@ -370,6 +376,9 @@ impl RunConfig {
         }
         if self.actor == ActorKind::Natural && self.critic != CriticPreset::Compat {
             return Err(ConfigError::NaturalNeedsCompat);
+        }
+        if let Some(c) = self.clip_norm {
+            range("clip norm", c, c.is_finite() && c > 0.0, "a finite c > 0")?;
         }
         if let MixRule::Trimmed(f) = self.mixing {
             range(

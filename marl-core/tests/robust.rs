@@ -18,6 +18,8 @@ const WINDOW: u64 = 1000;
 struct Outcome {
     /// Round it diverged at, if it did.
     diverged: Option<u64>,
+    /// Received vectors the honest agents clipped.
+    clipped: u64,
     /// Globally averaged reward over the last WINDOW rounds (all agents' rewards).
     reward: f64,
     /// RMS distance of the honest agents' critics to their mean, at the end.
@@ -27,10 +29,15 @@ struct Outcome {
 }
 
 fn run(mixing: MixRule, liar_factor: Option<f64>) -> Outcome {
+    run_clipped(mixing, liar_factor, None)
+}
+
+fn run_clipped(mixing: MixRule, liar_factor: Option<f64>, clip_norm: Option<f64>) -> Outcome {
     let cfg = RunConfig {
         n: N,
         topology: TopologySpec::Full,
         mixing,
+        clip_norm,
         ..RunConfig::default()
     };
     let mut sim = NetworkedSim::new(Model::new(cfg).unwrap());
@@ -46,6 +53,7 @@ fn run(mixing: MixRule, liar_factor: Option<f64>) -> Outcome {
             Err(AgentError::Diverged(_)) => {
                 return Outcome {
                     diverged: Some(r),
+                    clipped: 0,
                     reward: f64::NAN,
                     honest_disagreement: f64::INFINITY,
                     honest_mean: Vec::new(),
@@ -60,8 +68,10 @@ fn run(mixing: MixRule, liar_factor: Option<f64>) -> Outcome {
     let mean = (0..k)
         .map(|c| honest.iter().map(|w| w[c]).sum::<f64>() / honest.len() as f64)
         .collect();
+    let clipped = sim.agents()[..LIAR].iter().map(|a| a.clipped()).sum();
     Outcome {
         diverged: None,
+        clipped,
         reward: sum / count as f64,
         honest_disagreement: rms,
         honest_mean: mean,
@@ -173,4 +183,51 @@ fn trimmed_mean_and_median_per_coordinate() {
         ..RunConfig::default()
     };
     assert!(bad.validate().is_err());
+}
+
+/// A norm cap bounds what a liar with huge vectors (`+1000 × wt`) can do to the
+/// weighted rule: unclipped, the honest agents diverge within a few rounds; with
+/// `clip_norm` at twice the fault-free critic's norm they never diverge and their critics
+/// end at the cap (measured: norm 4.403 against a cap of 4.404; asserted within 5 %),
+/// though the liar still biases them (measured: reward -2.44 against -0.82). Removing the
+/// bias is the robust rules' job (trimmed mean above); the cap turns a crash into bounded
+/// damage where trimming is impossible (fewer than 2F + 1 neighbours). Without a liar the
+/// cap costs nothing beyond the reward tolerance.
+#[test]
+fn a_norm_cap_bounds_a_liar_with_huge_vectors() {
+    let clean = run(MixRule::Weighted, None);
+    let norm = clean.honest_mean.iter().map(|x| x * x).sum::<f64>().sqrt();
+    let cap = 2.0 * norm;
+    let huge = run(MixRule::Weighted, Some(1000.0));
+    eprintln!(
+        "weighted, liar x1000, no cap: diverged at {:?}",
+        huge.diverged
+    );
+    assert!(
+        huge.diverged.is_some(),
+        "an unclipped x1000 liar did not make weighted mixing diverge: {huge:?}"
+    );
+    let capped = run_clipped(MixRule::Weighted, Some(1000.0), Some(cap));
+    let capped_norm = capped.honest_mean.iter().map(|x| x * x).sum::<f64>().sqrt();
+    eprintln!(
+        "weighted, liar x1000, clip_norm {cap:.3}: reward {:.4} (fault-free {:.4}), honest critic norm {capped_norm:.3}, {} vectors clipped",
+        capped.reward, clean.reward, capped.clipped
+    );
+    assert_eq!(capped.diverged, None, "{capped:?}");
+    assert!(capped.reward.is_finite());
+    assert!(capped.clipped > 0, "the liar's vectors were clipped");
+    assert!(
+        capped_norm <= 1.05 * cap,
+        "honest critics {capped_norm} beyond the cap {cap}"
+    );
+    let honest = run_clipped(MixRule::Weighted, None, Some(cap));
+    eprintln!(
+        "weighted, no liar, clip_norm {cap:.3}: reward {:.4}, {} vectors clipped",
+        honest.reward, honest.clipped
+    );
+    assert_eq!(honest.diverged, None);
+    assert!(
+        (honest.reward - clean.reward).abs() <= REWARD_TOL,
+        "{honest:?}"
+    );
 }

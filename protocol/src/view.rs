@@ -65,6 +65,9 @@ pub struct Counters {
     pub gossip_bytes_sent: u64,
     /// Gossip messages accepted by the decoder.
     pub gossip_received: u64,
+    /// Received critic vectors scaled down to the run's `clip_norm` before mixing.
+    #[serde(default)]
+    pub clipped: u64,
     /// Rejections by reason (gossip, plant, reward).
     pub rejected: BTreeMap<String, u64>,
     /// Times the transition chain was restarted (missed rounds, restarts).
