@@ -7,6 +7,7 @@ use clap::{Parser, Subcommand};
 
 mod bench;
 mod bench_core;
+mod keys;
 mod replicate;
 mod roles;
 
@@ -30,6 +31,9 @@ enum Command {
     Dashboard(roles::DashboardArgs),
     /// Simulate a run spec fault-free (the reference of the chaos suite); prints JSON.
     Sim(roles::SimArgs),
+    /// Generate a run's credentials: a CA, a certificate, key and password per role, and
+    /// each role's zenoh config (mutual TLS, user/password, default-deny ACL).
+    Keys(keys::KeysArgs),
     /// Exit 0 when an HTTP endpoint answers 200 (container healthchecks: no curl needed).
     Healthcheck(roles::HealthcheckArgs),
     /// Benchmark the networked runtime: rounds/s and per-phase latency vs the zenoh floor.
@@ -59,6 +63,7 @@ fn main() -> ExitCode {
         Command::Dashboard(args) => roles::dashboard(args),
         Command::Healthcheck(args) => roles::healthcheck(args),
         Command::Sim(args) => roles::sim(args),
+        Command::Keys(args) => keys::run(args),
     };
     match result {
         Ok(code) => code,

@@ -12,6 +12,7 @@ use clap::Args;
 use marl_core::config::{
     ActorKind, CriticPreset, MixRule, RewardSign, RunConfig, TopologySpec, WeightRule,
 };
+use protocol::secure::Role;
 use protocol::{NetOptions, PROTOCOL_VERSION, RunSpec, Timing};
 use tracing::info;
 
@@ -72,6 +73,10 @@ pub struct SpecArgs {
     /// (robust against F misbehaving neighbours; needs 2F + 1 neighbours, see SECURITY.md).
     #[arg(long, default_value = "weighted")]
     mixing: MixRule,
+    /// Cap on the norm of every received critic vector (scaled down to it before mixing,
+    /// counted); default: no cap.
+    #[arg(long)]
+    clip_norm: Option<f64>,
     /// Intended graph: random, full, ring or `0-1,1-2,...`.
     #[arg(long, default_value = "random")]
     topology: TopologySpec,
@@ -118,10 +123,14 @@ impl SpecArgs {
             ("--start-timeout-ms", self.start_timeout_ms.to_string()),
             ("--checkpoint-every", self.checkpoint_every.to_string()),
         ];
-        pairs
+        let mut args: Vec<String> = pairs
             .into_iter()
             .flat_map(|(k, v)| [k.to_owned(), v])
-            .collect()
+            .collect();
+        if let Some(c) = self.clip_norm {
+            args.extend(["--clip-norm".to_owned(), c.to_string()]);
+        }
+        args
     }
 
     /// The run spec these flags describe.
@@ -133,6 +142,7 @@ impl SpecArgs {
             actor: self.actor,
             weights: self.weights,
             mixing: self.mixing,
+            clip_norm: self.clip_norm,
             topology: self.topology.clone(),
             reward: self.reward,
             t0: self.t0,
@@ -506,6 +516,11 @@ pub struct UpArgs {
     /// the plant's endpoint listens, so outside tools dial that one).
     #[arg(long, value_enum, default_value_t = Sessions::PerRole)]
     sessions: Sessions,
+    /// Authenticated and access-controlled: generate a fresh key set for this run in
+    /// <data-dir>/keys (`netmarl keys`), give every role its certificate, password and
+    /// the default-deny ACL, and use tls/ endpoints. Needs `--sessions per-role`.
+    #[arg(long)]
+    secure: bool,
 }
 
 /// How the roles of an embedded run reach zenoh.
@@ -524,6 +539,8 @@ pub struct Layout {
     pub(crate) agent_connect: Vec<Vec<String>>,
     pub(crate) plant_http: SocketAddr,
     pub(crate) agent_http: Vec<SocketAddr>,
+    /// The run's key directory (`netmarl keys`) when secure: every role gets its config.
+    pub(crate) keys: Option<PathBuf>,
 }
 
 impl Layout {
@@ -533,8 +550,28 @@ impl Layout {
             connect: std::iter::once(self.plant_listen.clone())
                 .chain(self.agent_listen.iter().cloned())
                 .collect(),
+            config_file: self.config(Role::Dashboard),
             ..NetOptions::default()
         }
+    }
+
+    /// The role's zenoh config file, when secure.
+    pub fn config(&self, role: Role) -> Option<PathBuf> {
+        self.keys.as_deref().map(|d| role.config_file(d))
+    }
+
+    /// Switches to secure: `tls/` endpoints and the key set in `keys`.
+    pub fn secure(mut self, keys: PathBuf) -> Self {
+        let tls = |e: &mut String| {
+            if let Some(rest) = e.strip_prefix("tcp/") {
+                *e = format!("quic/{rest}");
+            }
+        };
+        tls(&mut self.plant_listen);
+        self.agent_listen.iter_mut().for_each(tls);
+        self.agent_connect.iter_mut().flatten().for_each(tls);
+        self.keys = Some(keys);
+        self
     }
 }
 
@@ -561,6 +598,7 @@ pub fn layout(n: usize, base: u16, http: u16) -> Result<Layout> {
         agent_connect,
         plant_http: addr(http as usize),
         agent_http: (0..n).map(|i| addr(http as usize + 1 + i)).collect(),
+        keys: None,
     })
 }
 
@@ -604,8 +642,25 @@ fn prepare_data_dir(dir: &Path, spec: &RunSpec, fresh: bool) -> Result<()> {
 pub fn up(args: UpArgs) -> Result<ExitCode> {
     let spec = args.spec.spec()?;
     let n = spec.config.n;
-    let l = layout(n, args.base_port, args.http_port)?;
+    let mut l = layout(n, args.base_port, args.http_port)?;
     prepare_data_dir(&args.data_dir, &spec, args.fresh)?;
+    if args.secure {
+        if args.sessions == Sessions::Shared {
+            bail!(
+                "--secure needs --sessions per-role: one shared session has no peers to authenticate"
+            );
+        }
+        let dir = args.data_dir.join("keys");
+        protocol::secure::generate(&protocol::secure::KeyOptions {
+            run: spec.run.clone(),
+            agents: n,
+            out: dir.clone(),
+            mount: None,
+            valid_days: 30,
+            force: true,
+        })?;
+        l = l.secure(std::fs::canonicalize(&dir)?);
+    }
     println!(
         "netmarl up: run `{}`, seed {}, N = {n}, critic {}, actor {}, weights {}, topology {}, reward {}, {} mode",
         spec.run,
@@ -621,6 +676,12 @@ pub fn up(args: UpArgs) -> Result<ExitCode> {
             "embedded"
         },
     );
+    if let Some(dir) = &l.keys {
+        println!(
+            "  secure: mutual TLS + user/password + default-deny ACL, fresh keys every start in {}",
+            dir.display()
+        );
+    }
     println!(
         "  plant:  http://{}/state   (zenoh {})",
         l.plant_http, l.plant_listen
@@ -721,6 +782,7 @@ pub async fn run_embedded(
             net: NetOptions {
                 listen: vec![l.agent_listen[i].clone()],
                 connect: l.agent_connect[i].clone(),
+                config_file: l.config(Role::Agent(i)),
                 ..NetOptions::default()
             },
             data_dir: data_dir.to_owned(),
@@ -737,6 +799,7 @@ pub async fn run_embedded(
         spec,
         net: NetOptions {
             listen: vec![l.plant_listen.clone()],
+            config_file: l.config(Role::Plant),
             ..NetOptions::default()
         },
         data_dir: data_dir.to_owned(),
@@ -848,6 +911,9 @@ fn up_processes(
     if let Some(r) = args.rounds {
         plant_cmd.args(["--rounds", &r.to_string()]);
     }
+    if let Some(f) = l.config(Role::Plant) {
+        plant_cmd.arg("--zenoh-config").arg(f);
+    }
     let mut children = Vec::new();
     for i in 0..spec.config.n {
         let mut c = std::process::Command::new(&exe);
@@ -864,6 +930,9 @@ fn up_processes(
         ]);
         for e in &l.agent_connect[i] {
             c.args(["--connect", e]);
+        }
+        if let Some(f) = l.config(Role::Agent(i)) {
+            c.arg("--zenoh-config").arg(f);
         }
         c.arg("--data-dir")
             .arg(&args.data_dir)
@@ -884,6 +953,9 @@ fn up_processes(
         ]);
         for e in l.dashboard_net().connect {
             c.args(["--connect", &e]);
+        }
+        if let Some(f) = l.config(Role::Dashboard) {
+            c.arg("--zenoh-config").arg(f);
         }
         c.arg("--db").arg(args.data_dir.join("dashboard.sqlite"));
         if let Some(f) = file {
@@ -964,27 +1036,17 @@ mod tests {
         s: SpecArgs,
     }
 
-    /// One shared session must not change a single bit: the embedded run with every role
-    /// on one session ends where the simulator does, agent by agent.
-    #[test]
-    fn a_shared_session_run_equals_the_simulator() {
-        let a =
-            P::try_parse_from(["x", "--run", "shared", "--n", "4", "--topology", "full"]).unwrap();
+    /// Runs 300 rounds embedded and checks every agent's θ, w and μ against the simulator
+    /// bit for bit.
+    fn embedded_run_equals_the_simulator(run: &str, sessions: Sessions, l: &Layout, dir: &Path) {
+        let a = P::try_parse_from(["x", "--run", run, "--n", "4", "--topology", "full"]).unwrap();
         let spec = a.s.spec().unwrap();
         let cfg = spec.config.clone();
-        let l = Layout {
-            plant_listen: "tcp/127.0.0.1:0".into(),
-            agent_listen: vec![String::new(); 4],
-            agent_connect: vec![Vec::new(); 4],
-            plant_http: SocketAddr::from(([127, 0, 0, 1], 0)),
-            agent_http: vec![SocketAddr::from(([127, 0, 0, 1], 0)); 4],
-        };
-        let dir = tempfile::tempdir().unwrap();
         let (plant, agents) = runtime().unwrap().block_on(run_embedded(
             spec,
-            Sessions::Shared,
-            &l,
-            dir.path(),
+            sessions,
+            l,
+            dir,
             Some(300),
             false,
             None,
@@ -1023,6 +1085,47 @@ mod tests {
             views.iter().map(|v| v.steps).collect::<Vec<_>>()
         );
         assert_eq!(checked, [true; 4], "every agent compared");
+    }
+
+    /// One shared session must not change a single bit: the embedded run with every role
+    /// on one session ends where the simulator does, agent by agent.
+    #[test]
+    fn a_shared_session_run_equals_the_simulator() {
+        let l = Layout {
+            plant_listen: "tcp/127.0.0.1:0".into(),
+            agent_listen: vec![String::new(); 4],
+            agent_connect: vec![Vec::new(); 4],
+            plant_http: SocketAddr::from(([127, 0, 0, 1], 0)),
+            agent_http: vec![SocketAddr::from(([127, 0, 0, 1], 0)); 4],
+            keys: None,
+        };
+        let dir = tempfile::tempdir().unwrap();
+        embedded_run_equals_the_simulator("shared", Sessions::Shared, &l, dir.path());
+    }
+
+    /// `up --secure`'s wiring: per-role sessions over mutual TLS with user/password and
+    /// the default-deny ACL still run the exact algorithm (nothing the run needs is denied).
+    #[test]
+    fn a_secure_run_equals_the_simulator() {
+        let dir = tempfile::tempdir().unwrap();
+        let keys = dir.path().join("keys");
+        protocol::secure::generate(&protocol::secure::KeyOptions {
+            run: "sec".into(),
+            agents: 4,
+            out: keys.clone(),
+            mount: None,
+            valid_days: 1,
+            force: false,
+        })
+        .unwrap();
+        // Five consecutive free ports (the plant and 4 agents).
+        let base = (20_000..60_000u16)
+            .step_by(97)
+            .find(|b| (0..5).all(|i| std::net::TcpListener::bind(("127.0.0.1", b + i)).is_ok()))
+            .unwrap();
+        let l = layout(4, base, 1).unwrap().secure(keys);
+        assert!(l.plant_listen.starts_with("quic/"), "{}", l.plant_listen);
+        embedded_run_equals_the_simulator("sec", Sessions::PerRole, &l, dir.path());
     }
 
     #[test]

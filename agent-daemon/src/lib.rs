@@ -164,11 +164,6 @@ pub async fn run(
             true,
         ),
     };
-    let _alive = session
-        .liveliness()
-        .declare_token(keys.alive_agent(me))
-        .await
-        .map_err(zerr)?;
     let spec = tokio::select! {
         s = protocol::fetch_spec(&session, &keys, opts.spec_timeout) => s.map_err(|e| DaemonError::Spec(e.to_string()))?,
         () = tokio::time::sleep(opts.spec_timeout + Duration::from_secs(1)) => return Err(DaemonError::Spec("timed out".into())),
@@ -323,6 +318,15 @@ pub async fn run(
             .await
             .map_err(zerr)?
     };
+    // Presence last, after every subscriber and the queryable: declarations travel in
+    // order on each link, so a peer that sees this token already routes gossip to us (with
+    // it first, a peer could start round 0 before our gossip subscriber reached it, and
+    // that round's message to us would go nowhere).
+    let _alive = session
+        .liveliness()
+        .declare_token(keys.alive_agent(me))
+        .await
+        .map_err(zerr)?;
     // Ready once every other agent of the run is seen (or after the start timeout): the
     // plant starts round 0 only when all agents are ready, so round 0's neighbours are
     // known. This runs beside the round loop, so a restarted agent rejoins at once.
@@ -594,6 +598,7 @@ impl Driver {
             for j in &v.neighbours.clone() {
                 *v.mixed_from.entry(*j).or_default() += 1;
             }
+            v.counters.clipped += report.clipped as u64;
             v.weights = report.weights;
             v.missing = report.missing;
             v.disagreement = report.disagreement;

@@ -7,6 +7,7 @@
 pub mod checkpoint;
 pub mod keys;
 pub mod net;
+pub mod secure;
 pub mod view;
 pub mod wire;
 

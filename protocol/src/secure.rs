@@ -1,0 +1,564 @@
+//! Per-run credentials and the zenoh security configuration of every role.
+//!
+//! [`generate`] writes, for one run of N agents, into one directory:
+//!
+//! | file | what | mode |
+//! |---|---|---|
+//! | `ca.cert.pem` | the run's certificate authority (its key is never written) | 0644 |
+//! | `<role>.cert.pem`, `<role>.key.pem` | the role's certificate (CN = role name) and key | 0644, 0600 |
+//! | `<role>.dict` | `user:password` of every role that may dial this one | 0600 |
+//! | `<role>.json5` | the role's zenoh config: mutual TLS, user/password, the run's ACL | 0600 |
+//! | `keys.json` | [`Manifest`]: run, N, roles, validity | 0644 |
+//!
+//! Roles are `plant`, `agent-<i>` and `dashboard`. A process is started with
+//! `--zenoh-config <dir>/<role>.json5` and `tls/…` endpoints.
+//!
+//! **Identity is the certificate.** Mutual TLS tells both ends of every link the other's
+//! common name, and the ACL's subjects are common names. User/password is a second factor
+//! checked by the accepting side only (zenoh 1.10: the dialer learns no username), and an
+//! acceptor holds its dialers' passwords in its dictionary; so a password alone never
+//! grants an identity here, a key signed by the run's CA does.
+//!
+//! **The ACL** ([`acl`]) is the same for every role, default deny. For each subject it
+//! allows, on the run's keys only: the puts it may send (ingress, checked by the
+//! receiver) and receive (egress, checked by the sender), the queries it may send and
+//! answer, the replies it may give and receive, and its own liveliness tokens.
+//! Declarations (subscribers, queryables, liveliness subscribers and queries) carry no
+//! data and are allowed for every authenticated role. Hence: `reward/<i>` leaves the
+//! plant towards agent i only; `action/<i>`, `gossip/<i>/*`, `telemetry/<i>` and
+//! `state/<i>` replies are accepted from agent i only; `plant`, `reward/*` and
+//! `status/plant` from the plant only; `control` queries from the dashboard only.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use rand::Rng;
+use rand::distr::Alphanumeric;
+use serde::{Deserialize, Serialize};
+use serde_json::{Value, json};
+use thiserror::Error;
+
+use crate::Keys;
+
+/// The CA certificate's file name in a key directory.
+pub const CA_FILE: &str = "ca.cert.pem";
+/// The manifest's file name in a key directory.
+pub const MANIFEST_FILE: &str = "keys.json";
+
+/// One process's identity in a run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Role {
+    /// The plant (env-sim).
+    Plant,
+    /// Agent i.
+    Agent(usize),
+    /// The dashboard.
+    Dashboard,
+}
+
+impl Role {
+    /// The certificate common name and zenoh user name: `plant`, `agent-3`, `dashboard`.
+    pub fn name(&self) -> String {
+        match self {
+            Role::Plant => "plant".into(),
+            Role::Agent(i) => format!("agent-{i}"),
+            Role::Dashboard => "dashboard".into(),
+        }
+    }
+
+    /// `<dir>/<role>.json5`, the role's zenoh config.
+    pub fn config_file(&self, dir: &Path) -> PathBuf {
+        dir.join(format!("{}.json5", self.name()))
+    }
+
+    /// Every role of a run of `n` agents.
+    pub fn all(n: usize) -> Vec<Role> {
+        std::iter::once(Role::Plant)
+            .chain((0..n).map(Role::Agent))
+            .chain(std::iter::once(Role::Dashboard))
+            .collect()
+    }
+}
+
+impl std::fmt::Display for Role {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.name())
+    }
+}
+
+/// What [`generate`] is asked for.
+#[derive(Clone, Debug)]
+pub struct KeyOptions {
+    /// Run id (the ACL covers `netmarl/<run>/**` only).
+    pub run: String,
+    /// Number of agents.
+    pub agents: usize,
+    /// Directory to write into (created; must not hold a key set unless `force`).
+    pub out: PathBuf,
+    /// The path under which the processes will see `out` (a container mount such as
+    /// `/keys`); default: `out` made absolute.
+    pub mount: Option<PathBuf>,
+    /// Certificate validity in days from now.
+    pub valid_days: u32,
+    /// Overwrite an existing key set.
+    pub force: bool,
+}
+
+/// What a key directory holds (`keys.json`).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Manifest {
+    /// Run id.
+    pub run: String,
+    /// Number of agents.
+    pub agents: usize,
+    /// Role names, in order: plant, agent-0 … agent-(N-1), dashboard.
+    pub roles: Vec<String>,
+    /// Where the configs expect the directory.
+    pub mount: PathBuf,
+    /// Certificates expire at this Unix time (seconds).
+    pub not_after_unix: i64,
+}
+
+/// Why no key set could be written.
+#[derive(Debug, Error)]
+pub enum SecureError {
+    /// Bad request.
+    #[error("{0}")]
+    Invalid(String),
+    /// Certificate generation failed.
+    #[error("certificate generation: {0}")]
+    Cert(#[from] rcgen::Error),
+    /// A file could not be written or read.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// What went wrong.
+        source: std::io::Error,
+    },
+    /// The manifest does not describe this run.
+    #[error("{0}")]
+    Mismatch(String),
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> SecureError + '_ {
+    move |source| SecureError::Io {
+        path: path.to_owned(),
+        source,
+    }
+}
+
+fn write_file(path: &Path, text: &str, secret: bool) -> Result<(), SecureError> {
+    let mut opts = std::fs::OpenOptions::new();
+    opts.write(true).create(true).truncate(true);
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::OpenOptionsExt;
+        opts.mode(if secret { 0o600 } else { 0o644 });
+    }
+    let mut f = opts.open(path).map_err(io(path))?;
+    f.write_all(text.as_bytes()).map_err(io(path))?;
+    f.sync_all().map_err(io(path))?;
+    #[cfg(unix)]
+    {
+        // `mode` applies to new files only; an overwritten one keeps its old bits.
+        use std::os::unix::fs::PermissionsExt;
+        let mode = if secret { 0o600 } else { 0o644 };
+        std::fs::set_permissions(path, std::fs::Permissions::from_mode(mode)).map_err(io(path))?;
+    }
+    Ok(())
+}
+
+fn password() -> String {
+    rand::rng()
+        .sample_iter(&Alphanumeric)
+        .take(32)
+        .map(char::from)
+        .collect()
+}
+
+/// The roles that may dial `role` (its dictionary): everyone else for the plant and the
+/// agents (which side dials is the deployment's choice), nobody for the dashboard (it
+/// only dials).
+fn dialers(role: Role, n: usize) -> Vec<Role> {
+    match role {
+        Role::Dashboard => Vec::new(),
+        _ => Role::all(n).into_iter().filter(|r| *r != role).collect(),
+    }
+}
+
+/// Writes a fresh key set for one run (see the module docs). Returns the manifest.
+pub fn generate(opts: &KeyOptions) -> Result<Manifest, SecureError> {
+    let keys = Keys::new(&opts.run).map_err(|e| SecureError::Invalid(e.to_string()))?;
+    if opts.agents == 0 || opts.agents > 1000 {
+        return Err(SecureError::Invalid(format!(
+            "--agents must be 1-1000, got {}",
+            opts.agents
+        )));
+    }
+    if opts.valid_days == 0 {
+        return Err(SecureError::Invalid(
+            "--valid-days must be at least 1".into(),
+        ));
+    }
+    let manifest_path = opts.out.join(MANIFEST_FILE);
+    if manifest_path.exists() && !opts.force {
+        return Err(SecureError::Invalid(format!(
+            "{} already holds a key set; pass --force to replace it",
+            opts.out.display()
+        )));
+    }
+    std::fs::create_dir_all(&opts.out).map_err(io(&opts.out))?;
+    let mount = match &opts.mount {
+        Some(m) => m.clone(),
+        None => std::fs::canonicalize(&opts.out).map_err(io(&opts.out))?,
+    };
+    let now = rcgen::date_time_ymd(1970, 1, 1)
+        + std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap_or_default();
+    // A day of slack for clocks behind ours.
+    let not_before = now - std::time::Duration::from_secs(86_400);
+    let not_after = now + std::time::Duration::from_secs(86_400 * u64::from(opts.valid_days));
+
+    let ca_key = rcgen::KeyPair::generate()?;
+    let mut ca_params = rcgen::CertificateParams::new(Vec::<String>::new())?;
+    ca_params.distinguished_name = rcgen::DistinguishedName::new();
+    ca_params.distinguished_name.push(
+        rcgen::DnType::CommonName,
+        format!("netmarl run {} CA", opts.run),
+    );
+    ca_params.is_ca = rcgen::IsCa::Ca(rcgen::BasicConstraints::Constrained(0));
+    ca_params.key_usages = vec![
+        rcgen::KeyUsagePurpose::KeyCertSign,
+        rcgen::KeyUsagePurpose::CrlSign,
+    ];
+    ca_params.not_before = not_before;
+    ca_params.not_after = not_after;
+    let ca_cert = ca_params.self_signed(&ca_key)?;
+    let issuer = rcgen::Issuer::new(ca_params, &ca_key);
+    let ca_path = opts.out.join(CA_FILE);
+    write_file(&ca_path, &ca_cert.pem(), false)?;
+
+    let roles = Role::all(opts.agents);
+    let passwords: Vec<String> = roles.iter().map(|_| password()).collect();
+    let acl = acl(&keys, opts.agents);
+    for (idx, role) in roles.iter().enumerate() {
+        let name = role.name();
+        let key = rcgen::KeyPair::generate()?;
+        let mut params = rcgen::CertificateParams::new(vec![name.clone(), "localhost".into()])?;
+        params
+            .subject_alt_names
+            .push(rcgen::SanType::IpAddress([127, 0, 0, 1].into()));
+        params.distinguished_name = rcgen::DistinguishedName::new();
+        params
+            .distinguished_name
+            .push(rcgen::DnType::CommonName, name.clone());
+        params.key_usages = vec![
+            rcgen::KeyUsagePurpose::DigitalSignature,
+            rcgen::KeyUsagePurpose::KeyEncipherment,
+        ];
+        params.extended_key_usages = vec![
+            rcgen::ExtendedKeyUsagePurpose::ServerAuth,
+            rcgen::ExtendedKeyUsagePurpose::ClientAuth,
+        ];
+        params.not_before = not_before;
+        params.not_after = not_after;
+        let cert = params.signed_by(&key, &issuer)?;
+        let cert_file = format!("{name}.cert.pem");
+        let key_file = format!("{name}.key.pem");
+        write_file(&opts.out.join(&cert_file), &cert.pem(), false)?;
+        write_file(&opts.out.join(&key_file), &key.serialize_pem(), true)?;
+        let dial = dialers(*role, opts.agents);
+        let dict_file = format!("{name}.dict");
+        if !dial.is_empty() {
+            let mut text = String::new();
+            for d in &dial {
+                let j = roles
+                    .iter()
+                    .position(|r| r == d)
+                    .expect("a role of the run");
+                text.push_str(&format!("{}:{}\n", d.name(), passwords[j]));
+            }
+            write_file(&opts.out.join(&dict_file), &text, true)?;
+        }
+        let at = |f: &str| mount.join(f).display().to_string();
+        let mut usrpwd = json!({ "user": name, "password": passwords[idx] });
+        if !dial.is_empty() {
+            usrpwd["dictionary_file"] = json!(at(&dict_file));
+        }
+        let config = json!({
+            "transport": {
+                "link": {
+                    "tls": {
+                        "root_ca_certificate": at(CA_FILE),
+                        "listen_certificate": at(&cert_file),
+                        "listen_private_key": at(&key_file),
+                        "connect_certificate": at(&cert_file),
+                        "connect_private_key": at(&key_file),
+                        "enable_mtls": true,
+                        // Identity is the certificate's CN, checked by the ACL on both
+                        // ends; host names (compose service names, loopback) are not.
+                        "verify_name_on_connect": false,
+                    }
+                },
+                "auth": { "usrpwd": usrpwd },
+            },
+            "access_control": acl,
+        });
+        let text = format!(
+            "// netmarl run `{}`, role {name}: generated by `netmarl keys`; secret (mode 0600).\n{}\n",
+            opts.run,
+            serde_json::to_string_pretty(&config).expect("json")
+        );
+        write_file(&role.config_file(&opts.out), &text, true)?;
+    }
+    let manifest = Manifest {
+        run: opts.run.clone(),
+        agents: opts.agents,
+        roles: roles.iter().map(Role::name).collect(),
+        mount,
+        not_after_unix: not_after.unix_timestamp(),
+    };
+    write_file(
+        &manifest_path,
+        &serde_json::to_string_pretty(&manifest).expect("json"),
+        false,
+    )?;
+    Ok(manifest)
+}
+
+/// Reads a key directory's manifest and checks it is for run `run` with `n` agents.
+pub fn check(dir: &Path, run: &str, n: usize) -> Result<Manifest, SecureError> {
+    let path = dir.join(MANIFEST_FILE);
+    let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+    let m: Manifest = serde_json::from_str(&text)
+        .map_err(|e| SecureError::Mismatch(format!("{}: {e}", path.display())))?;
+    if m.run != run || m.agents != n {
+        return Err(SecureError::Mismatch(format!(
+            "{} holds keys for run `{}` with {} agents, not run `{run}` with {n}; run `netmarl keys` again",
+            dir.display(),
+            m.run,
+            m.agents
+        )));
+    }
+    Ok(m)
+}
+
+/// What one subject may do, as key expressions relative to the run prefix.
+struct Grants {
+    /// Puts it may send (accepted from it on ingress).
+    sends: Vec<String>,
+    /// Puts it may receive (sent to it on egress).
+    receives: Vec<String>,
+    /// Queries it may send (ingress) and replies it may receive (egress).
+    queries: Vec<String>,
+    /// Queries it answers (egress to it).
+    answers: Vec<String>,
+    /// Replies it may give (ingress from it).
+    replies: Vec<String>,
+    /// Its liveliness tokens (ingress from it).
+    tokens: Vec<String>,
+}
+
+fn grants(role: Role) -> Grants {
+    let v = |xs: &[&str]| xs.iter().map(|s| (*s).to_owned()).collect::<Vec<_>>();
+    match role {
+        Role::Plant => Grants {
+            sends: v(&["plant", "reward/*", "status/plant"]),
+            receives: v(&["action/*"]),
+            queries: Vec::new(),
+            answers: v(&["spec", "control"]),
+            replies: v(&["spec", "control"]),
+            tokens: v(&["alive/plant"]),
+        },
+        Role::Agent(i) => Grants {
+            sends: vec![
+                format!("action/{i}"),
+                format!("gossip/{i}/*"),
+                format!("telemetry/{i}"),
+            ],
+            receives: vec![
+                "plant".into(),
+                format!("reward/{i}"),
+                format!("gossip/*/{i}"),
+            ],
+            queries: v(&["spec"]),
+            answers: v(&["state/*"]),
+            replies: vec![format!("state/{i}")],
+            tokens: vec![format!("alive/agent/{i}"), format!("ready/agent/{i}")],
+        },
+        Role::Dashboard => Grants {
+            sends: Vec::new(),
+            receives: v(&["status/plant", "telemetry/*"]),
+            queries: v(&["spec", "state/*", "control"]),
+            answers: Vec::new(),
+            replies: Vec::new(),
+            tokens: Vec::new(),
+        },
+    }
+}
+
+/// The run's access-control block (zenoh's `access_control`), the same for every role.
+pub fn acl(keys: &Keys, n: usize) -> Value {
+    let p = keys.prefix();
+    let full = |ks: &[String]| ks.iter().map(|k| format!("{p}/{k}")).collect::<Vec<_>>();
+    let mut rules = vec![
+        json!({
+            "id": "declarations",
+            "messages": ["declare_subscriber", "declare_queryable",
+                         "declare_liveliness_subscriber", "liveliness_query"],
+            "flows": ["ingress", "egress"],
+            "permission": "allow",
+            "key_exprs": [format!("{p}/**")],
+        }),
+        json!({
+            "id": "presence-out",
+            "messages": ["liveliness_token"],
+            "flows": ["egress"],
+            "permission": "allow",
+            "key_exprs": [format!("{p}/alive/**"), format!("{p}/ready/**")],
+        }),
+    ];
+    let roles = Role::all(n);
+    let mut subjects = vec![json!({
+        "id": "everyone",
+        "cert_common_names": roles.iter().map(Role::name).collect::<Vec<_>>(),
+    })];
+    let mut policies = vec![json!({
+        "id": "everyone",
+        "rules": ["declarations", "presence-out"],
+        "subjects": ["everyone"],
+    })];
+    for role in roles {
+        let name = role.name();
+        let g = grants(role);
+        let mut ids = Vec::new();
+        let mut rule = |what: &str, message: &str, flow: &str, ks: &[String]| {
+            if ks.is_empty() {
+                return;
+            }
+            let id = format!("{name}-{what}");
+            rules.push(json!({
+                "id": id,
+                "messages": [message],
+                "flows": [flow],
+                "permission": "allow",
+                "key_exprs": full(ks),
+            }));
+            ids.push(id);
+        };
+        rule("sends", "put", "ingress", &g.sends);
+        rule("receives", "put", "egress", &g.receives);
+        rule("queries", "query", "ingress", &g.queries);
+        rule("gets-replies", "reply", "egress", &g.queries);
+        rule("answers", "query", "egress", &g.answers);
+        rule("replies", "reply", "ingress", &g.replies);
+        rule("tokens", "liveliness_token", "ingress", &g.tokens);
+        subjects.push(json!({ "id": name, "cert_common_names": [name] }));
+        policies.push(json!({ "id": name, "rules": ids, "subjects": [name] }));
+    }
+    json!({
+        "enabled": true,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_key_set_loads_as_zenoh_configs_with_secrets_private() {
+        let dir = tempfile::tempdir().unwrap();
+        let opts = KeyOptions {
+            run: "t".into(),
+            agents: 3,
+            out: dir.path().join("keys"),
+            mount: None,
+            valid_days: 30,
+            force: false,
+        };
+        let m = generate(&opts).unwrap();
+        assert_eq!(
+            m.roles,
+            ["plant", "agent-0", "agent-1", "agent-2", "dashboard"]
+        );
+        for role in Role::all(3) {
+            let path = role.config_file(&opts.out);
+            let c = zenoh::Config::from_file(&path)
+                .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            let text = format!("{c}");
+            assert!(text.contains("\"deny\""), "{text}");
+            #[cfg(unix)]
+            {
+                use std::os::unix::fs::PermissionsExt;
+                let mode = std::fs::metadata(&path).unwrap().permissions().mode() & 0o777;
+                assert_eq!(mode, 0o600, "{}", path.display());
+                let key = opts.out.join(format!("{role}.key.pem"));
+                let mode = std::fs::metadata(&key).unwrap().permissions().mode() & 0o777;
+                assert_eq!(mode, 0o600, "{}", key.display());
+            }
+        }
+        // The plant's dictionary names every other role, each with a distinct password.
+        let dict = std::fs::read_to_string(opts.out.join("plant.dict")).unwrap();
+        let lines: Vec<&str> = dict.lines().collect();
+        assert_eq!(lines.len(), 4, "{dict}");
+        let pw: std::collections::BTreeSet<&str> =
+            lines.iter().map(|l| l.split_once(':').unwrap().1).collect();
+        assert_eq!(pw.len(), 4);
+        assert!(!opts.out.join("dashboard.dict").exists());
+        // Not overwritten without --force; the manifest is checked against the run.
+        assert!(generate(&opts).is_err());
+        assert!(
+            generate(&KeyOptions {
+                force: true,
+                ..opts.clone()
+            })
+            .is_ok()
+        );
+        assert!(check(&opts.out, "t", 3).is_ok());
+        assert!(check(&opts.out, "t", 4).is_err());
+        assert!(check(&opts.out, "other", 3).is_err());
+    }
+
+    #[test]
+    fn the_acl_grants_each_role_only_its_own_keys() {
+        let keys = Keys::new("r").unwrap();
+        let a = acl(&keys, 2);
+        let rule = |id: &str| {
+            a["rules"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|r| r["id"] == id)
+                .unwrap_or_else(|| panic!("no rule {id}"))
+                .clone()
+        };
+        assert_eq!(
+            rule("agent-1-receives")["key_exprs"],
+            json!([
+                "netmarl/r/plant",
+                "netmarl/r/reward/1",
+                "netmarl/r/gossip/*/1"
+            ])
+        );
+        assert_eq!(rule("agent-0-sends")["flows"], json!(["ingress"]));
+        assert_eq!(
+            rule("dashboard-queries")["key_exprs"],
+            json!(["netmarl/r/spec", "netmarl/r/state/*", "netmarl/r/control"])
+        );
+        assert!(
+            !a["rules"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .any(|r| r["id"] == "dashboard-sends"),
+            "the dashboard publishes nothing"
+        );
+        assert_eq!(a["default_permission"], "deny");
+    }
+}
