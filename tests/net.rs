@@ -39,6 +39,9 @@ struct ClusterSpec {
     /// Link lease (failure detection). Tests that inject no fault use a long one, so a
     /// CPU-starved process (CI beside a build) is never taken for a dead one.
     lease_ms: u64,
+    /// A key directory (`netmarl keys`, run `t`): QUIC endpoints and every process on its
+    /// role's config (mutual TLS, user/password, default-deny ACL).
+    keys: Option<PathBuf>,
 }
 
 impl Default for ClusterSpec {
@@ -54,6 +57,7 @@ impl Default for ClusterSpec {
             checkpoint_every: 100,
             distinct_addresses: false,
             lease_ms: 1000,
+            keys: None,
         }
     }
 }
@@ -90,8 +94,21 @@ impl ClusterSpec {
         let agent_http: Vec<SocketAddr> = (0..n)
             .map(|i| SocketAddr::from(([127, 0, 0, 1], base + n as u16 + 2 + i as u16)))
             .collect();
+        let scheme = if self.keys.is_some() { "quic" } else { "tcp" };
         let ep = |addr: [u8; 4], port: u16| {
-            format!("tcp/{}.{}.{}.{}:{port}", addr[0], addr[1], addr[2], addr[3])
+            format!(
+                "{scheme}/{}.{}.{}.{}:{port}",
+                addr[0], addr[1], addr[2], addr[3]
+            )
+        };
+        let config = |role: protocol::secure::Role| -> Vec<String> {
+            match &self.keys {
+                Some(dir) => vec![
+                    "--zenoh-config".into(),
+                    role.config_file(dir).display().to_string(),
+                ],
+                None => Vec::new(),
+            }
         };
         let s = |x: &str| x.to_owned();
         let mut plant_args = vec![
@@ -132,6 +149,7 @@ impl ClusterSpec {
         if let Some(r) = self.rounds {
             plant_args.extend([s("--rounds"), r.to_string()]);
         }
+        plant_args.extend(config(protocol::secure::Role::Plant));
         let mut agents = Vec::new();
         for i in 0..n {
             // Dial with our own address as source, so OS rules can tell agents apart.
@@ -173,6 +191,7 @@ impl ClusterSpec {
                     format!("{}{bind}", ep(ip(j), agent_port(j))),
                 ]);
             }
+            a.extend(config(protocol::secure::Role::Agent(i)));
             agents.push(Proc::start(a, dir.join(format!("agent{i}.log"))));
         }
         let plant = Proc::start(plant_args, dir.join("plant.log"));
@@ -697,4 +716,283 @@ fn an_os_level_link_cut_is_detected_the_rest_keeps_exchanging_and_the_heal_resto
         back.as_secs_f64(),
         round_before_heal - round_at_cut
     );
+}
+
+/// What a probe session saw.
+#[derive(Debug)]
+struct Probed {
+    /// Samples received per subscribed key expression.
+    samples: Vec<u64>,
+    /// Messages it published.
+    forged: u64,
+    /// Most peers its session had at once while the run was on (0: it never joined).
+    peers: usize,
+}
+
+/// A zenoh session beside a run: built from `config` (a role's key-set config, with
+/// `overrides` applied on top, or a plain config), dialing `connect`, counting samples on
+/// each of `subscribe`, and, with `forge`, publishing on keys that belong to others every
+/// 5 ms: agent 2's and agent 3's gossip to agent 0 (well formed, sender id = key, the
+/// current round, huge values), agent 0's action and agent 0's reward. Forged messages go
+/// to remote peers only (a session delivers its own puts to its own subscribers).
+fn probe(
+    config: Option<PathBuf>,
+    overrides: Vec<(&'static str, String)>,
+    connect: Vec<String>,
+    subscribe: Vec<String>,
+    forge: Option<(usize, Box<dyn Fn() -> u64 + Send>)>,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> std::thread::JoinHandle<Probed> {
+    use protocol::zenoh::sample::Locality;
+    use std::sync::atomic::{AtomicU64, Ordering};
+    std::thread::spawn(move || {
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(async move {
+            let opts = protocol::NetOptions {
+                connect,
+                config_file: config,
+                ..protocol::NetOptions::default()
+            };
+            let mut c = protocol::zenoh_config(&opts).unwrap();
+            for (k, v) in &overrides {
+                c.insert_json5(k, v).unwrap();
+            }
+            let session = protocol::zenoh::open(c).await.unwrap();
+            let keys = protocol::Keys::new("t").unwrap();
+            let mut counts = Vec::new();
+            let mut subs = Vec::new();
+            for key in subscribe {
+                let n = std::sync::Arc::new(AtomicU64::new(0));
+                let m = n.clone();
+                subs.push(
+                    session
+                        .declare_subscriber(key)
+                        .callback(move |_| {
+                            m.fetch_add(1, Ordering::Relaxed);
+                        })
+                        .await
+                        .unwrap(),
+                );
+                counts.push(n);
+            }
+            let mut forged = 0u64;
+            let mut peers = 0;
+            let mut tick = 0u64;
+            while !stop.load(Ordering::SeqCst) {
+                tick += 1;
+                if tick % 20 == 0 {
+                    peers = peers.max(session.info().peers_zid().await.count());
+                }
+                if let Some((k, round_of)) = &forge {
+                    let now = round_of();
+                    for round in [now, now + 1] {
+                        for from in [2, 3] {
+                            let g = protocol::GossipMsg {
+                                v: protocol::PROTOCOL_VERSION,
+                                round,
+                                from,
+                                degree: 3,
+                                w: vec![1e3; *k],
+                            };
+                            session
+                                .put(keys.gossip(from, 0), protocol::encode_round(&g))
+                                .allowed_destination(Locality::Remote)
+                                .await
+                                .unwrap();
+                        }
+                        let a = protocol::ActionMsg {
+                            v: protocol::PROTOCOL_VERSION,
+                            round,
+                            agent: 0,
+                            a: 50.0,
+                            eta: 50.0,
+                        };
+                        session
+                            .put(keys.action(0), protocol::encode_round(&a))
+                            .allowed_destination(Locality::Remote)
+                            .await
+                            .unwrap();
+                        let r = protocol::RewardMsg {
+                            v: protocol::PROTOCOL_VERSION,
+                            round,
+                            agent: 0,
+                            reward: 1e3,
+                        };
+                        session
+                            .put(keys.reward(0), protocol::encode_round(&r))
+                            .allowed_destination(Locality::Remote)
+                            .await
+                            .unwrap();
+                        forged += 4;
+                    }
+                }
+                tokio::time::sleep(Duration::from_millis(5)).await;
+            }
+            drop(subs);
+            session.close().await.unwrap();
+            Probed {
+                samples: counts.iter().map(|n| n.load(Ordering::Relaxed)).collect(),
+                forged,
+                peers,
+            }
+        })
+    })
+}
+
+fn generate_keys(dir: &std::path::Path, n: usize) -> PathBuf {
+    let out = dir.join("keys");
+    protocol::secure::generate(&protocol::secure::KeyOptions {
+        run: "t".into(),
+        agents: n,
+        out: out.clone(),
+        mount: None,
+        valid_days: 1,
+        force: false,
+    })
+    .unwrap();
+    out
+}
+
+fn listen_endpoint(p: &Proc) -> String {
+    p.args[p.args.iter().position(|x| x == "--listen").unwrap() + 1].clone()
+}
+
+/// Issue 6's acceptance, over real processes: with the key set (QUIC + mutual TLS +
+/// user/password + default-deny ACL) a curious agent subscribing to another agent's
+/// reward gets nothing while its own arrives; its forged gossip, action and reward on
+/// other agents' keys are dropped; peers with a wrong password, a certificate of another
+/// CA or no credentials never join; and the run equals the simulator bit for bit. The
+/// same probes against a run without the key set read the reward and move agent 0 off
+/// the simulator, so each assertion could fail.
+#[test]
+fn the_acl_keeps_rewards_private_drops_impersonation_and_refuses_outsiders() {
+    use std::sync::Arc;
+    use std::sync::atomic::AtomicBool;
+    let rounds = 400;
+    let n = 4;
+    let keydir = tempfile::tempdir().unwrap();
+    let keys = generate_keys(keydir.path(), n);
+    let other_ca = generate_keys(&keydir.path().join("other"), n);
+    let k = marl_core::critic::dim(CriticPreset::Compat, n);
+    for secure in [false, true] {
+        let spec = ClusterSpec {
+            n,
+            topology: TopologySpec::Full,
+            rounds: Some(rounds),
+            lease_ms: 5000,
+            keys: secure.then(|| keys.clone()),
+            ..ClusterSpec::default()
+        };
+        let mut c = spec.start();
+        let plant_ep = listen_endpoint(&c.plant);
+        let agent0_ep = listen_endpoint(&c.agents[0]);
+        let stop = Arc::new(AtomicBool::new(false));
+        let http0 = c.agent_http[0];
+        let pk = protocol::Keys::new("t").unwrap();
+        // The curious agent: agent 1's own credentials, a second session of its own.
+        let curious = probe(
+            secure.then(|| protocol::secure::Role::Agent(1).config_file(&keys)),
+            Vec::new(),
+            vec![plant_ep.clone(), agent0_ep.clone()],
+            vec![pk.reward(0), pk.reward(1)],
+            Some((
+                k,
+                Box::new(move || state(http0).and_then(|s| s["round"].as_u64()).unwrap_or(0)),
+            )),
+            stop.clone(),
+        );
+        let mut outsiders = Vec::new();
+        if secure {
+            let agent1 = protocol::secure::Role::Agent(1);
+            let cases: Vec<(&str, Option<PathBuf>, Vec<(&'static str, String)>)> = vec![
+                (
+                    "wrong password",
+                    Some(agent1.config_file(&keys)),
+                    vec![("transport/auth/usrpwd/password", "\"guess\"".into())],
+                ),
+                (
+                    "the right certificate and no password",
+                    Some(agent1.config_file(&keys)),
+                    vec![
+                        ("transport/auth/usrpwd/user", "null".into()),
+                        ("transport/auth/usrpwd/password", "null".into()),
+                    ],
+                ),
+                (
+                    "certificate of another CA",
+                    Some(agent1.config_file(&other_ca)),
+                    Vec::new(),
+                ),
+                ("no credentials", None, Vec::new()),
+            ];
+            for (what, cfg, overrides) in cases {
+                outsiders.push((
+                    what,
+                    probe(
+                        cfg,
+                        overrides,
+                        vec![plant_ep.clone(), agent0_ep.clone()],
+                        vec![format!("{}/**", pk.prefix())],
+                        None,
+                        stop.clone(),
+                    ),
+                ));
+            }
+        }
+        let done = c.plant.finish(Duration::from_secs(300));
+        stop.store(true, std::sync::atomic::Ordering::SeqCst);
+        assert_eq!(done["finished"], true, "{done}");
+        let seen = curious.join().unwrap();
+        eprintln!("secure = {secure}: curious agent 1 {seen:?}");
+        if !secure {
+            assert!(
+                seen.samples[0] > 0,
+                "control: without the ACL agent 1 reads agent 0's reward"
+            );
+            let st = c.agent_state(0).unwrap();
+            let mut sim = NetworkedSim::new(Model::new(spec.config()).unwrap());
+            for _ in 0..rounds {
+                sim.step().unwrap();
+            }
+            assert_ne!(
+                bits(&st["w"]),
+                vec_bits(sim.agents()[0].w().iter().copied()),
+                "control: without the ACL the forged gossip moves agent 0"
+            );
+            continue;
+        }
+        assert_eq!(
+            seen.samples[0], 0,
+            "agent 1 received agent 0's reward through the ACL"
+        );
+        assert!(
+            seen.samples[1] >= 200,
+            "agent 1's own reward reaches its second session: {seen:?}"
+        );
+        assert!(seen.forged > 0);
+        assert_eq!(done["missing_actions"], 0, "{done}");
+        assert_equals_simulator(&c, &spec.config(), rounds);
+        for i in 0..n {
+            let st = c.agent_state(i).unwrap();
+            assert_eq!(
+                st["counters"]["rejected"],
+                serde_json::json!({}),
+                "agent {i}: nothing forged reached its decoder"
+            );
+        }
+        for (what, h) in outsiders {
+            let o = h.join().unwrap();
+            eprintln!("outsider with {what}: {o:?}");
+            assert_eq!(o.samples, vec![0], "{what}: received samples of the run");
+            assert_eq!(o.peers, 0, "{what}: joined as a peer");
+        }
+        eprintln!(
+            "secure: {rounds} rounds equal the simulator; agent 1 got {} of its own rewards and 0 of agent 0's; {} forged messages dropped",
+            seen.samples[1], seen.forged
+        );
+    }
 }
