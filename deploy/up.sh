@@ -2,10 +2,20 @@
 # Brings the compose deployment up: builds netmarl:local (deploy/build-image.sh),
 # writes the compose file for N agents (default 8) and a dashboard token, starts the
 # stack and waits until the dashboard reports every agent alive and the run advancing.
-# Usage: deploy/up.sh [N]        (deploy/down.sh removes it, volumes included)
+# Usage: deploy/up.sh [N] [--secure]   (deploy/down.sh [N] [--secure] removes it, volumes
+# included). --secure: a fresh key set (netmarl keys) in generated/keys, QUIC endpoints,
+# every service on its role's config (mutual TLS, user/password, default-deny ACL).
 set -euo pipefail
 cd "$(dirname "$0")"
-N="${1:-8}"
+N=8
+SECURE=0
+for arg in "$@"; do
+  case "$arg" in
+    --secure) SECURE=1 ;;
+    ''|*[!0-9]*) echo "usage: deploy/up.sh [N] [--secure]" >&2; exit 2 ;;
+    *) N="$arg" ;;
+  esac
+done
 PROJECT="${NETMARL_PROJECT:-netmarl}"
 PORT="${NETMARL_DASHBOARD_PORT:-18000}"
 command -v docker >/dev/null || { echo "error: docker not found" >&2; exit 1; }
@@ -13,18 +23,26 @@ command -v docker-compose >/dev/null || { echo "error: docker-compose not found 
 ./build-image.sh
 mkdir -p generated
 FILE="generated/docker-compose.n$N.yml"
-case "$N" in
-  8) FILE=docker-compose.yml ;;
-  20) FILE=docker-compose.n20.yml ;;
-  *) ./compose.py --n "$N" --port "$PORT" --out "$FILE" ;;
-esac
+if [ "$SECURE" = 1 ]; then
+  FILE="generated/docker-compose.secure.n$N.yml"
+  ./compose.py --n "$N" --port "$PORT" --secure --out "$FILE"
+  # Fresh credentials for every deployment; the CA key is never written.
+  ../target/static/x86_64-unknown-linux-gnu/release/netmarl keys --agents "$N" \
+    --out generated/keys --mount /keys --force
+else
+  case "$N" in
+    8) FILE=docker-compose.yml ;;
+    20) FILE=docker-compose.n20.yml ;;
+    *) ./compose.py --n "$N" --port "$PORT" --out "$FILE" ;;
+  esac
+fi
 # A fresh token per deployment, readable only by its owner.
 umask 077
 if [ ! -s generated/dashboard.token ]; then
   head -c 16 /dev/urandom | od -An -tx1 | tr -d ' \n' > generated/dashboard.token
 fi
 printf 'NETMARL_DASHBOARD_TOKEN=%s\n' "$(cat generated/dashboard.token)" > generated/env
-echo "up: $FILE (project $PROJECT, N = $N)"
+echo "up: $FILE (project $PROJECT, N = $N$([ "$SECURE" = 1 ] && echo ', secure'))"
 docker-compose -p "$PROJECT" -f "$FILE" --env-file generated/env up -d --remove-orphans
 echo "up: waiting for the dashboard to see $N agents alive and the run advancing"
 python3 - "$PORT" "$N" <<'PY'

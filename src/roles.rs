@@ -643,13 +643,13 @@ pub fn up(args: UpArgs) -> Result<ExitCode> {
     let spec = args.spec.spec()?;
     let n = spec.config.n;
     let mut l = layout(n, args.base_port, args.http_port)?;
+    if args.secure && args.sessions == Sessions::Shared {
+        bail!(
+            "--secure needs --sessions per-role: one shared session has no peers to authenticate"
+        );
+    }
     prepare_data_dir(&args.data_dir, &spec, args.fresh)?;
     if args.secure {
-        if args.sessions == Sessions::Shared {
-            bail!(
-                "--secure needs --sessions per-role: one shared session has no peers to authenticate"
-            );
-        }
         let dir = args.data_dir.join("keys");
         protocol::secure::generate(&protocol::secure::KeyOptions {
             run: spec.run.clone(),
@@ -678,7 +678,7 @@ pub fn up(args: UpArgs) -> Result<ExitCode> {
     );
     if let Some(dir) = &l.keys {
         println!(
-            "  secure: mutual TLS + user/password + default-deny ACL, fresh keys every start in {}",
+            "  secure: QUIC with mutual TLS + user/password + default-deny ACL, fresh keys every start in {}",
             dir.display()
         );
     }

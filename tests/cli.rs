@@ -142,6 +142,69 @@ fn bad_arguments_are_refused_with_a_clear_message() {
     }
 }
 
+/// `netmarl keys` writes a key set, refuses to overwrite it without --force and refuses
+/// bad input; `up --secure` refuses a shared session.
+#[test]
+fn keys_writes_a_key_set_once_and_refuses_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("k");
+    let run = |extra: &[&str]| {
+        netmarl()
+            .args(["keys", "--agents", "3", "--run", "r1", "--out"])
+            .arg(&out)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let first = run(&[]);
+    let stdout = String::from_utf8_lossy(&first.stdout);
+    assert!(first.status.success(), "{stdout}");
+    assert!(stdout.contains("3 agents, 5 roles"), "{stdout}");
+    for f in [
+        "ca.cert.pem",
+        "plant.json5",
+        "agent-2.key.pem",
+        "dashboard.json5",
+        "keys.json",
+    ] {
+        assert!(nonempty(&out.join(f)), "{f} missing");
+    }
+    let again = run(&[]);
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("--force"));
+    assert!(run(&["--force"]).status.success());
+    let cases: [(&[&str], &str); 3] = [
+        (&["keys", "--agents", "0", "--out"], "--agents must be"),
+        (
+            &["keys", "--agents", "2", "--run", "a/b", "--out"],
+            "run id",
+        ),
+        (
+            &[
+                "up",
+                "--secure",
+                "--sessions",
+                "shared",
+                "--rounds",
+                "1",
+                "--data-dir",
+            ],
+            "--secure needs --sessions per-role",
+        ),
+    ];
+    for (args, needle) in cases {
+        let out = netmarl()
+            .args(args)
+            .arg(dir.path().join("data"))
+            .current_dir(dir.path())
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{args:?} should fail");
+        assert!(stderr.contains(needle), "{args:?}: stderr was {stderr}");
+    }
+}
+
 #[test]
 fn ctrl_c_stops_cleanly_and_writes_nothing() {
     let dir = tempfile::tempdir().unwrap();
