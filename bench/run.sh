@@ -33,7 +33,7 @@ mkdir -p "$out"
 echo "bench: machine: $(nproc) CPUs, $(awk '/MemTotal/ {printf "%.0f GiB", $2/1048576}' /proc/meminfo), $(uname -sr), load $(cut -d' ' -f1-3 /proc/loadavg)"
 if [ "$quick" = 1 ]; then
   python3 bench/core.py --bin "$bin" --quick --json "$out/core.json" | tee "$out/core.md"
-  "$bin" bench-net --n 5 --processes-n 4 --rounds 200 --pings 200 2>"$out/net.log" | tee "$out/net.md"
+  "$bin" bench-net --n 5 --secure-n 4 --processes-n 4 --rounds 200 --pings 200 2>"$out/net.log" | tee "$out/net.md"
 else
   python3 bench/core.py --bin "$bin" --json "$out/core.json" | tee "$out/core.md"
   "$bin" bench-net 2>"$out/net.log" | tee "$out/net.md"

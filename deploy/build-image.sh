@@ -19,9 +19,9 @@ strip "$ROOT/netmarl" 2>/dev/null || true
 printf 'hosts: files dns\n' > "$ROOT/etc/nsswitch.conf"
 printf 'root:x:0:0:root:/:/netmarl\n' > "$ROOT/etc/passwd"
 chmod 1777 "$ROOT/tmp"
+# No RUST_LOG: the binary's default filter (protocol::secure::DEFAULT_LOG_FILTER) applies.
 tar -C "$ROOT" -c . | docker import \
   --change 'ENTRYPOINT ["/netmarl"]' \
   --change 'WORKDIR /data' \
-  --change 'ENV RUST_LOG=info,zenoh=warn' \
   - netmarl:local >/dev/null
 echo "build-image: netmarl:local ($(du -h "$ROOT/netmarl" | cut -f1) binary)"

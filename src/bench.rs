@@ -42,6 +42,10 @@ pub struct BenchNetArgs {
     /// N = 100 (4,950 of them) agents did not even fetch the spec within 60 s here.
     #[arg(long, default_value_t = 50)]
     per_role_max_n: usize,
+    /// Agent counts of the embedded secure runs (`up --secure`: a session per role over
+    /// QUIC with mutual TLS, passwords and the ACL; empty or 0: none).
+    #[arg(long, value_delimiter = ',', default_value = "5,20")]
+    secure_n: Vec<usize>,
     /// Agent counts of the multi-process runs (empty or 0: none).
     #[arg(long, value_delimiter = ',', default_value = "8,20")]
     processes_n: Vec<usize>,
@@ -351,6 +355,42 @@ pub fn run(args: BenchNetArgs) -> Result<ExitCode> {
             let _ = std::fs::remove_dir_all(&dir);
             eprintln!("{mode}, N = {n}: done");
         }
+    }
+    for &n in args.secure_n.iter().filter(|&&n| n > 0) {
+        let spec = spec_for(n)?;
+        let dir = scratch_dir(&format!("s{n}"))?;
+        let keys = dir.join("keys");
+        protocol::secure::generate(&protocol::secure::KeyOptions {
+            run: spec.run.clone(),
+            agents: n,
+            out: keys.clone(),
+            mount: None,
+            valid_days: 1,
+            force: true,
+        })?;
+        let l = roles::layout(n, args.base_port + 10, args.base_port + 2000)?.secure(keys);
+        let before = proc_mem_mb("self", "VmRSS:");
+        let sampler = RssSampler::start();
+        let (plant, agents) = rt.block_on(roles::run_embedded(
+            spec,
+            roles::Sessions::PerRole,
+            &l,
+            &dir,
+            Some(args.rounds),
+            false,
+            None,
+            std::future::pending(),
+        ));
+        let peak = sampler.peak();
+        let plant = plant?;
+        let agents: Vec<_> = agents.into_iter().collect::<Result<_>>()?;
+        let mode = "embedded, per role, secure (QUIC + mTLS + ACL)";
+        let mut r = row(mode, n, &plant, &agents);
+        r.rss_mb = (peak - before).max(0.0) / n as f64;
+        r.rss_upper_mb = peak / n as f64;
+        rows.push(r);
+        let _ = std::fs::remove_dir_all(&dir);
+        eprintln!("{mode}, N = {n}: done");
     }
     for &n in args.processes_n.iter().filter(|&&n| n > 0) {
         let l = roles::layout(n, args.base_port + 500, args.base_port + 3000)?;

@@ -770,6 +770,11 @@ pub async fn run_embedded(
             }
         }
     };
+    // When the plant has run its rounds, its last Step still starts one agent round
+    // (TD step, gossip, mix, action). Stopping the agents at once would cut that round in
+    // some and not others, and a neighbour that left is mixed without: final states
+    // would depend on who stopped first. Each round ends within the gossip deadline.
+    let last_round_grace = Duration::from_millis(spec.timing.gossip_deadline_ms + 200);
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
         let _ = rx.wait_for(|s| *s).await;
@@ -815,7 +820,13 @@ pub async fn run_embedded(
     tokio::pin!(plant);
     tokio::pin!(stop);
     let plant_result = tokio::select! {
-        r = &mut plant => r,
+        r = &mut plant => {
+            tokio::select! {
+                () = tokio::time::sleep(last_round_grace) => {}
+                () = &mut stop => {}
+            }
+            r
+        }
         () = &mut stop => {
             eprintln!("stopping: checkpointing every agent and the plant");
             let _ = stop_tx.send(true);

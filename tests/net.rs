@@ -718,6 +718,9 @@ fn an_os_level_link_cut_is_detected_the_rest_keeps_exchanging_and_the_heal_resto
     );
 }
 
+/// Zenoh config keys and JSON5 values applied over a probe's config.
+type Overrides = Vec<(&'static str, String)>;
+
 /// What a probe session saw.
 #[derive(Debug)]
 struct Probed {
@@ -737,7 +740,7 @@ struct Probed {
 /// to remote peers only (a session delivers its own puts to its own subscribers).
 fn probe(
     config: Option<PathBuf>,
-    overrides: Vec<(&'static str, String)>,
+    overrides: Overrides,
     connect: Vec<String>,
     subscribe: Vec<String>,
     forge: Option<(usize, Box<dyn Fn() -> u64 + Send>)>,
@@ -908,7 +911,7 @@ fn the_acl_keeps_rewards_private_drops_impersonation_and_refuses_outsiders() {
         let mut outsiders = Vec::new();
         if secure {
             let agent1 = protocol::secure::Role::Agent(1);
-            let cases: Vec<(&str, Option<PathBuf>, Vec<(&'static str, String)>)> = vec![
+            let cases: Vec<(&str, Option<PathBuf>, Overrides)> = vec![
                 (
                     "wrong password",
                     Some(agent1.config_file(&keys)),

@@ -40,6 +40,12 @@ use thiserror::Error;
 
 use crate::Keys;
 
+/// The default log filter of every netmarl process: zenoh at warn, less two warnings a
+/// secure run prints per link by design: host names are not verified (identity is the
+/// certificate's CN, which the ACL checks on both ends), and "multiple network interfaces"
+/// from the ACL (its subjects never name an interface, so every interface matches).
+pub const DEFAULT_LOG_FILTER: &str = "info,zenoh=warn,zenoh_link_commons::quic::utils=error,zenoh::net::routing::interceptor::access_control=error";
+
 /// The CA certificate's file name in a key directory.
 pub const CA_FILE: &str = "ca.cert.pem";
 /// The manifest's file name in a key directory.
@@ -136,9 +142,6 @@ pub enum SecureError {
         /// What went wrong.
         source: std::io::Error,
     },
-    /// The manifest does not describe this run.
-    #[error("{0}")]
-    Mismatch(String),
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> SecureError + '_ {
@@ -254,10 +257,8 @@ pub fn generate(opts: &KeyOptions) -> Result<Manifest, SecureError> {
         params
             .distinguished_name
             .push(rcgen::DnType::CommonName, name.clone());
-        params.key_usages = vec![
-            rcgen::KeyUsagePurpose::DigitalSignature,
-            rcgen::KeyUsagePurpose::KeyEncipherment,
-        ];
+        // ECDSA keys (rcgen's default, P-256) sign; they never encipher.
+        params.key_usages = vec![rcgen::KeyUsagePurpose::DigitalSignature];
         params.extended_key_usages = vec![
             rcgen::ExtendedKeyUsagePurpose::ServerAuth,
             rcgen::ExtendedKeyUsagePurpose::ClientAuth,
@@ -326,23 +327,6 @@ pub fn generate(opts: &KeyOptions) -> Result<Manifest, SecureError> {
         false,
     )?;
     Ok(manifest)
-}
-
-/// Reads a key directory's manifest and checks it is for run `run` with `n` agents.
-pub fn check(dir: &Path, run: &str, n: usize) -> Result<Manifest, SecureError> {
-    let path = dir.join(MANIFEST_FILE);
-    let text = std::fs::read_to_string(&path).map_err(io(&path))?;
-    let m: Manifest = serde_json::from_str(&text)
-        .map_err(|e| SecureError::Mismatch(format!("{}: {e}", path.display())))?;
-    if m.run != run || m.agents != n {
-        return Err(SecureError::Mismatch(format!(
-            "{} holds keys for run `{}` with {} agents, not run `{run}` with {n}; run `netmarl keys` again",
-            dir.display(),
-            m.run,
-            m.agents
-        )));
-    }
-    Ok(m)
 }
 
 /// What one subject may do, as key expressions relative to the run prefix.
@@ -511,7 +495,7 @@ mod tests {
             lines.iter().map(|l| l.split_once(':').unwrap().1).collect();
         assert_eq!(pw.len(), 4);
         assert!(!opts.out.join("dashboard.dict").exists());
-        // Not overwritten without --force; the manifest is checked against the run.
+        // Not overwritten without --force; the manifest says what the set is for.
         assert!(generate(&opts).is_err());
         assert!(
             generate(&KeyOptions {
@@ -520,9 +504,10 @@ mod tests {
             })
             .is_ok()
         );
-        assert!(check(&opts.out, "t", 3).is_ok());
-        assert!(check(&opts.out, "t", 4).is_err());
-        assert!(check(&opts.out, "other", 3).is_err());
+        let m2: Manifest =
+            serde_json::from_str(&std::fs::read_to_string(opts.out.join(MANIFEST_FILE)).unwrap())
+                .unwrap();
+        assert_eq!((m2.run.as_str(), m2.agents), ("t", 3));
     }
 
     #[test]

@@ -107,7 +107,7 @@ impl Proc {
             .unwrap();
         let child = Command::new(EXE)
             .args(&self.args)
-            .env("RUST_LOG", "info,zenoh=warn")
+            .env("RUST_LOG", protocol::secure::DEFAULT_LOG_FILTER)
             .stdout(out)
             .stderr(log)
             .spawn()
