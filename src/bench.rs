@@ -356,7 +356,7 @@ pub fn run(args: BenchNetArgs) -> Result<ExitCode> {
             eprintln!("{mode}, N = {n}: done");
         }
     }
-    for &n in args.secure_n.iter().filter(|&&n| n > 0) {
+    for (idx, &n) in args.secure_n.iter().filter(|&&n| n > 0).enumerate() {
         let spec = spec_for(n)?;
         let dir = scratch_dir(&format!("s{n}"))?;
         let keys = dir.join("keys");
@@ -368,7 +368,12 @@ pub fn run(args: BenchNetArgs) -> Result<ExitCode> {
             valid_days: 1,
             force: true,
         })?;
-        let l = roles::layout(n, args.base_port + 10, args.base_port + 2000)?.secure(keys);
+        // Fresh UDP ports for every secure run: a closed QUIC endpoint keeps its socket
+        // for a while (the next run on the same ports failed with "address in use").
+        let base = u16::try_from(usize::from(args.base_port) + 4000 + 150 * idx)
+            .ok()
+            .context("--base-port too high for the secure runs")?;
+        let l = roles::layout(n, base, args.base_port + 2000)?.secure(keys);
         let before = proc_mem_mb("self", "VmRSS:");
         let sampler = RssSampler::start();
         let (plant, agents) = rt.block_on(roles::run_embedded(

@@ -26,7 +26,7 @@ pub struct KeysArgs {
     /// Certificate validity, days.
     #[arg(long, default_value_t = 365)]
     valid_days: u32,
-    /// Replace an existing key set in --out.
+    /// Replace an existing key set in --out (every file of the previous set is removed).
     #[arg(long)]
     force: bool,
 }
@@ -59,7 +59,7 @@ pub fn run(args: KeysArgs) -> Result<ExitCode> {
     let plant = Role::Plant.config_file(&m.mount);
     let agent = Role::Agent(0).config_file(&m.mount);
     println!(
-        "  start each process with its config and tls/ endpoints, e.g.\n    netmarl plant --run {} --n {} --zenoh-config {} --listen tls/0.0.0.0:7447\n    netmarl agent --run {} --id 0 --zenoh-config {} --listen tls/0.0.0.0:7448 --connect tls/<plant>:7447",
+        "  start each process with its config and quic/ endpoints, e.g.\n    netmarl plant --run {} --n {} --zenoh-config {} --listen quic/0.0.0.0:7447\n    netmarl agent --run {} --id 0 --zenoh-config {} --listen quic/0.0.0.0:7448 --connect quic/<plant>:7447",
         m.run,
         m.agents,
         plant.display(),

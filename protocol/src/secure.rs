@@ -160,15 +160,17 @@ fn write_file(path: &Path, text: &str, secret: bool) -> Result<(), SecureError> 
         opts.mode(if secret { 0o600 } else { 0o644 });
     }
     let mut f = opts.open(path).map_err(io(path))?;
-    f.write_all(text.as_bytes()).map_err(io(path))?;
-    f.sync_all().map_err(io(path))?;
     #[cfg(unix)]
     {
-        // `mode` applies to new files only; an overwritten one keeps its old bits.
+        // `mode` applies to new files only; an overwritten one keeps its old bits, so
+        // they are set before a byte of the secret is written.
         use std::os::unix::fs::PermissionsExt;
         let mode = if secret { 0o600 } else { 0o644 };
-        std::fs::set_permissions(path, std::fs::Permissions::from_mode(mode)).map_err(io(path))?;
+        f.set_permissions(std::fs::Permissions::from_mode(mode))
+            .map_err(io(path))?;
     }
+    f.write_all(text.as_bytes()).map_err(io(path))?;
+    f.sync_all().map_err(io(path))?;
     Ok(())
 }
 
@@ -210,6 +212,20 @@ pub fn generate(opts: &KeyOptions) -> Result<Manifest, SecureError> {
             "{} already holds a key set; pass --force to replace it",
             opts.out.display()
         )));
+    }
+    if manifest_path.exists() {
+        // --force: the previous set goes entirely (a smaller N must not leave old roles).
+        for entry in std::fs::read_dir(&opts.out).map_err(io(&opts.out))? {
+            let path = entry.map_err(io(&opts.out))?.path();
+            let name = path.file_name().and_then(|f| f.to_str()).unwrap_or("");
+            let ours = [".cert.pem", ".key.pem", ".dict", ".json5"]
+                .iter()
+                .any(|x| name.ends_with(x))
+                || name == MANIFEST_FILE;
+            if ours {
+                std::fs::remove_file(&path).map_err(io(&path))?;
+            }
+        }
     }
     std::fs::create_dir_all(&opts.out).map_err(io(&opts.out))?;
     let mount = match &opts.mount {
@@ -497,17 +513,21 @@ mod tests {
         assert!(!opts.out.join("dashboard.dict").exists());
         // Not overwritten without --force; the manifest says what the set is for.
         assert!(generate(&opts).is_err());
+        let smaller = generate(&KeyOptions {
+            force: true,
+            agents: 2,
+            ..opts.clone()
+        })
+        .unwrap();
+        assert_eq!(smaller.agents, 2);
         assert!(
-            generate(&KeyOptions {
-                force: true,
-                ..opts.clone()
-            })
-            .is_ok()
+            !opts.out.join("agent-2.json5").exists(),
+            "--force leaves no role of the previous set"
         );
         let m2: Manifest =
             serde_json::from_str(&std::fs::read_to_string(opts.out.join(MANIFEST_FILE)).unwrap())
                 .unwrap();
-        assert_eq!((m2.run.as_str(), m2.agents), ("t", 3));
+        assert_eq!((m2.run.as_str(), m2.agents), ("t", 2));
     }
 
     #[test]
