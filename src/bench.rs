@@ -305,6 +305,38 @@ fn processes_run(n: usize, rounds: u64, l: &Layout, dir: &std::path::Path) -> Re
     Ok(r)
 }
 
+/// One embedded run of `rounds` rounds, with this process's RSS sampled throughout.
+fn embedded_row(
+    rt: &tokio::runtime::Runtime,
+    mode: &str,
+    spec: protocol::RunSpec,
+    sessions: roles::Sessions,
+    l: &Layout,
+    dir: &std::path::Path,
+    rounds: u64,
+) -> Result<Row> {
+    let n = spec.config.n;
+    let before = proc_mem_mb("self", "VmRSS:");
+    let sampler = RssSampler::start();
+    let (plant, agents) = rt.block_on(roles::run_embedded(
+        spec,
+        sessions,
+        l,
+        dir,
+        Some(rounds),
+        false,
+        None,
+        std::future::pending(),
+    ));
+    let peak = sampler.peak();
+    let plant = plant?;
+    let agents: Vec<_> = agents.into_iter().collect::<Result<_>>()?;
+    let mut r = row(mode, n, &plant, &agents);
+    r.rss_mb = (peak - before).max(0.0) / n as f64;
+    r.rss_upper_mb = peak / n as f64;
+    Ok(r)
+}
+
 /// Runs the benchmark and prints the table.
 pub fn run(args: BenchNetArgs) -> Result<ExitCode> {
     let rt = tokio::runtime::Builder::new_multi_thread()
@@ -329,29 +361,19 @@ pub fn run(args: BenchNetArgs) -> Result<ExitCode> {
             let spec = spec_for(n)?;
             let l = roles::layout(n, args.base_port + 10, args.base_port + 2000)?;
             let dir = scratch_dir(&format!("e{n}"))?;
-            let before = proc_mem_mb("self", "VmRSS:");
-            let sampler = RssSampler::start();
-            let (plant, agents) = rt.block_on(roles::run_embedded(
-                spec,
-                sessions,
-                &l,
-                &dir,
-                Some(args.rounds),
-                false,
-                None,
-                std::future::pending(),
-            ));
-            let peak = sampler.peak();
-            let plant = plant?;
-            let agents: Vec<_> = agents.into_iter().collect::<Result<_>>()?;
             let mode = match sessions {
                 roles::Sessions::PerRole => "embedded, session per role",
                 roles::Sessions::Shared => "embedded, one shared session",
             };
-            let mut r = row(mode, n, &plant, &agents);
-            r.rss_mb = (peak - before).max(0.0) / n as f64;
-            r.rss_upper_mb = peak / n as f64;
-            rows.push(r);
+            rows.push(embedded_row(
+                &rt,
+                mode,
+                spec,
+                sessions,
+                &l,
+                &dir,
+                args.rounds,
+            )?);
             let _ = std::fs::remove_dir_all(&dir);
             eprintln!("{mode}, N = {n}: done");
         }
@@ -374,26 +396,16 @@ pub fn run(args: BenchNetArgs) -> Result<ExitCode> {
             .ok()
             .context("--base-port too high for the secure runs")?;
         let l = roles::layout(n, base, args.base_port + 2000)?.secure(keys);
-        let before = proc_mem_mb("self", "VmRSS:");
-        let sampler = RssSampler::start();
-        let (plant, agents) = rt.block_on(roles::run_embedded(
+        let mode = "embedded, per role, secure (QUIC + mTLS + ACL)";
+        rows.push(embedded_row(
+            &rt,
+            mode,
             spec,
             roles::Sessions::PerRole,
             &l,
             &dir,
-            Some(args.rounds),
-            false,
-            None,
-            std::future::pending(),
-        ));
-        let peak = sampler.peak();
-        let plant = plant?;
-        let agents: Vec<_> = agents.into_iter().collect::<Result<_>>()?;
-        let mode = "embedded, per role, secure (QUIC + mTLS + ACL)";
-        let mut r = row(mode, n, &plant, &agents);
-        r.rss_mb = (peak - before).max(0.0) / n as f64;
-        r.rss_upper_mb = peak / n as f64;
-        rows.push(r);
+            args.rounds,
+        )?);
         let _ = std::fs::remove_dir_all(&dir);
         eprintln!("{mode}, N = {n}: done");
     }

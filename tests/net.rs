@@ -793,44 +793,41 @@ fn probe(
                 if let Some((k, round_of)) = &forge {
                     let now = round_of();
                     for round in [now, now + 1] {
-                        for from in [2, 3] {
-                            let g = protocol::GossipMsg {
+                        let gossip = |from: usize| {
+                            protocol::encode_round(&protocol::GossipMsg {
                                 v: protocol::PROTOCOL_VERSION,
                                 round,
                                 from,
                                 degree: 3,
                                 w: vec![1e3; *k],
-                            };
-                            session
-                                .put(keys.gossip(from, 0), protocol::encode_round(&g))
-                                .allowed_destination(Locality::Remote)
-                                .await
-                                .unwrap();
-                        }
-                        let a = protocol::ActionMsg {
+                            })
+                        };
+                        let action = protocol::encode_round(&protocol::ActionMsg {
                             v: protocol::PROTOCOL_VERSION,
                             round,
                             agent: 0,
                             a: 50.0,
                             eta: 50.0,
-                        };
-                        session
-                            .put(keys.action(0), protocol::encode_round(&a))
-                            .allowed_destination(Locality::Remote)
-                            .await
-                            .unwrap();
-                        let r = protocol::RewardMsg {
+                        });
+                        let reward = protocol::encode_round(&protocol::RewardMsg {
                             v: protocol::PROTOCOL_VERSION,
                             round,
                             agent: 0,
                             reward: 1e3,
-                        };
-                        session
-                            .put(keys.reward(0), protocol::encode_round(&r))
-                            .allowed_destination(Locality::Remote)
-                            .await
-                            .unwrap();
-                        forged += 4;
+                        });
+                        for (key, payload) in [
+                            (keys.gossip(2, 0), gossip(2)),
+                            (keys.gossip(3, 0), gossip(3)),
+                            (keys.action(0), action),
+                            (keys.reward(0), reward),
+                        ] {
+                            session
+                                .put(key, payload)
+                                .allowed_destination(Locality::Remote)
+                                .await
+                                .unwrap();
+                            forged += 1;
+                        }
                     }
                 }
                 tokio::time::sleep(Duration::from_millis(5)).await;
