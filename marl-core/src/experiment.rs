@@ -179,11 +179,6 @@ pub struct RunRecord {
     pub q_agents: Vec<usize>,
 }
 
-/// The fixed probe point of Fig. 1b: `s* = 0.5`, every `a*_j = 0.1`, means 0.
-pub const Q_PROBE_STATE: f64 = 0.5;
-/// See [`Q_PROBE_STATE`].
-pub const Q_PROBE_ACTION: f64 = 0.1;
-
 /// Runs the baseline job of `seed`.
 pub fn run_baseline(spec: &ExperimentSpec, seed: u64) -> BaselineRecord {
     let cfg = RunConfig {

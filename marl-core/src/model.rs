@@ -7,6 +7,12 @@ use crate::critic::{self, CriticPoint};
 use crate::env::Environment;
 use crate::topology::Topology;
 
+/// The fixed probe point of Fig. 1b: `s* = 0.5`, every `a*_j = 0.1`, means 0 (kept here,
+/// beside [`Model::probe_point`], so the model does not depend on the experiment).
+pub const Q_PROBE_STATE: f64 = 0.5;
+/// See [`Q_PROBE_STATE`].
+pub const Q_PROBE_ACTION: f64 = 0.1;
+
 /// A validated [`RunConfig`] and what it determines: the environment, the graph schedule,
 /// the critic dimension. Immutable and shared (`Arc`) by every agent of a process.
 #[derive(Debug)]
@@ -41,8 +47,8 @@ impl Model {
     pub fn probe_point(&self) -> CriticPoint {
         let n = self.cfg.n;
         self.point(
-            crate::experiment::Q_PROBE_STATE,
-            &vec![crate::experiment::Q_PROBE_ACTION; n],
+            Q_PROBE_STATE,
+            &vec![Q_PROBE_ACTION; n],
             &vec![0.0; n],
         )
     }

@@ -1,0 +1,244 @@
+//! One rule for every role's data directory.
+//!
+//! A role (`plant`, `agent-<i>`, `dashboard`) owns the files of the directory whose names
+//! start with `<role>.` (`plant.ckpt`, `agent-3.ckpt.prev`, `dashboard.sqlite-wal`, ...)
+//! and stamps them with the run they belong to in `<role>.spec.json`: the run id and the
+//! algorithm's configuration (N, seed, presets, stepsizes, topology). Deadlines, pacing
+//! and the checkpoint interval may change between restarts; anything else means the
+//! files are another run's, and resuming them would be silently wrong. So [`claim`]:
+//!
+//! - stamps an empty directory (creating it) and returns;
+//! - accepts the role's files when the stamp matches (a restart resumes);
+//! - refuses, in one line naming the directory and `--fresh`, when the stamp differs or
+//!   the role's files carry no stamp;
+//! - with `fresh`, removes the role's files first, never another role's.
+
+use std::path::{Path, PathBuf};
+
+use protocol::RunSpec;
+use serde_json::Value;
+use thiserror::Error;
+
+/// Why a role cannot use its data directory.
+#[derive(Debug, Error)]
+pub enum DataDirError {
+    /// The directory holds this role's files of another run.
+    #[error(
+        "{} holds {role} state of another run ({differs}); pass --fresh to discard it, or use another --data-dir",
+        dir.display()
+    )]
+    OtherRun {
+        /// The directory.
+        dir: PathBuf,
+        /// The role.
+        role: String,
+        /// What differs, e.g. `n 3 -> 4, seed 1 -> 2`.
+        differs: String,
+    },
+    /// The directory or a file in it cannot be read, written or removed.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The path.
+        path: PathBuf,
+        /// The error.
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> DataDirError + '_ {
+    move |source| DataDirError::Io {
+        path: path.to_owned(),
+        source,
+    }
+}
+
+/// What identifies a run's files: the run id and the algorithm's configuration.
+fn stamp(spec: &RunSpec) -> Value {
+    serde_json::json!({ "run": spec.run, "config": spec.config })
+}
+
+/// The stamp file of `role` in `dir`.
+pub fn stamp_path(dir: &Path, role: &str) -> PathBuf {
+    dir.join(format!("{role}.spec.json"))
+}
+
+/// The files of `role` in `dir` (names starting with `<role>.`).
+pub fn role_files(dir: &Path, role: &str) -> Result<Vec<PathBuf>, DataDirError> {
+    let prefix = format!("{role}.");
+    let entries = match std::fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(io(dir)(e)),
+    };
+    let mut files = Vec::new();
+    for entry in entries {
+        let path = entry.map_err(io(dir))?.path();
+        if path
+            .file_name()
+            .and_then(|f| f.to_str())
+            .is_some_and(|f| f.starts_with(&prefix))
+            && path.is_file()
+        {
+            files.push(path);
+        }
+    }
+    files.sort();
+    Ok(files)
+}
+
+/// Claims `dir` for `role` of the run `spec` (see the module doc).
+pub fn claim(dir: &Path, role: &str, spec: &RunSpec, fresh: bool) -> Result<(), DataDirError> {
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    let files = role_files(dir, role)?;
+    if fresh {
+        for f in &files {
+            std::fs::remove_file(f).map_err(io(f))?;
+        }
+    }
+    let stamp_file = stamp_path(dir, role);
+    let ours = stamp(spec);
+    if !fresh && !files.is_empty() {
+        let theirs = match std::fs::read(&stamp_file) {
+            Ok(bytes) => serde_json::from_slice::<Value>(&bytes).ok(),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+            Err(e) => return Err(io(&stamp_file)(e)),
+        };
+        match theirs {
+            Some(t) if t == ours => return Ok(()),
+            theirs => {
+                return Err(DataDirError::OtherRun {
+                    dir: dir.to_owned(),
+                    role: role.to_owned(),
+                    differs: match theirs {
+                        Some(t) => differences(&t, &ours),
+                        None => "its files carry no run stamp".into(),
+                    },
+                });
+            }
+        }
+    }
+    write_atomically(
+        &stamp_file,
+        &serde_json::to_vec_pretty(&ours).expect("json"),
+    )
+}
+
+fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), DataDirError> {
+    let tmp = path.with_extension("json.tmp");
+    std::fs::write(&tmp, bytes).map_err(io(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io(path))
+}
+
+/// Up to three differing fields, `name old -> new`, run id and config fields by name.
+fn differences(old: &Value, new: &Value) -> String {
+    let mut out = Vec::new();
+    let field = |v: &Value, k: &str| v.get(k).cloned().unwrap_or(Value::Null);
+    if field(old, "run") != field(new, "run") {
+        out.push(format!(
+            "run {} -> {}",
+            field(old, "run"),
+            field(new, "run")
+        ));
+    }
+    let (oc, nc) = (field(old, "config"), field(new, "config"));
+    let mut keys: Vec<&String> = oc
+        .as_object()
+        .into_iter()
+        .chain(nc.as_object())
+        .flat_map(|m| m.keys())
+        .collect();
+    keys.sort();
+    keys.dedup();
+    for k in keys {
+        let (o, n) = (field(&oc, k), field(&nc, k));
+        if o != n {
+            out.push(format!("{k} {} -> {}", short(&o), short(&n)));
+        }
+    }
+    let more = out.len().saturating_sub(3);
+    out.truncate(3);
+    if more > 0 {
+        out.push(format!("{more} more"));
+    }
+    if out.is_empty() {
+        "an unreadable run stamp".into()
+    } else {
+        out.join(", ")
+    }
+}
+
+fn short(v: &Value) -> String {
+    let s = v.to_string();
+    if s.chars().count() > 40 {
+        format!("{}…", s.chars().take(40).collect::<String>())
+    } else {
+        s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec(n: usize, seed: u64) -> RunSpec {
+        let config = marl_core_config(n, seed);
+        RunSpec {
+            v: protocol::PROTOCOL_VERSION,
+            run: "t".into(),
+            config,
+            timing: protocol::Timing::default(),
+            checkpoint_every: 10,
+        }
+    }
+
+    fn marl_core_config(n: usize, seed: u64) -> marl_core::RunConfig {
+        marl_core::RunConfig {
+            n,
+            seed,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn stamps_resumes_refuses_and_fresh_removes_only_the_role() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path().join("data");
+        claim(&d, "plant", &spec(3, 1), false).unwrap();
+        std::fs::write(d.join("plant.ckpt"), b"x").unwrap();
+        std::fs::write(d.join("agent-1.ckpt"), b"y").unwrap();
+        // Same run, other timing: resumes.
+        let mut retimed = spec(3, 1);
+        retimed.checkpoint_every = 99;
+        claim(&d, "plant", &retimed, false).unwrap();
+        // Other N and seed: one line naming the directory and --fresh.
+        let err = claim(&d, "plant", &spec(4, 2), false)
+            .unwrap_err()
+            .to_string();
+        assert!(!err.contains('\n'), "{err}");
+        assert!(err.contains(&d.display().to_string()), "{err}");
+        assert!(err.contains("--fresh"), "{err}");
+        assert!(
+            err.contains("n 3 -> 4") && err.contains("seed 1 -> 2"),
+            "{err}"
+        );
+        // --fresh: the plant's files go, agent 1's stay, the new stamp is written.
+        claim(&d, "plant", &spec(4, 2), true).unwrap();
+        assert!(!d.join("plant.ckpt").exists());
+        assert!(d.join("agent-1.ckpt").exists());
+        claim(&d, "plant", &spec(4, 2), false).unwrap();
+    }
+
+    #[test]
+    fn unstamped_files_are_refused_and_prefixes_do_not_collide() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("agent-1.ckpt"), b"x").unwrap();
+        let err = claim(dir.path(), "agent-1", &spec(3, 1), false).unwrap_err();
+        assert!(err.to_string().contains("no run stamp"), "{err}");
+        // agent-10's files are not agent-1's.
+        let other = tempfile::tempdir().unwrap();
+        std::fs::write(other.path().join("agent-10.ckpt"), b"x").unwrap();
+        claim(other.path(), "agent-1", &spec(3, 1), false).unwrap();
+        assert_eq!(role_files(other.path(), "agent-1").unwrap().len(), 1);
+    }
+}

@@ -1,0 +1,226 @@
+//! The one event loop every daemon runs around its core.
+
+use std::future::Future;
+use std::time::{Duration, Instant};
+
+use tokio::sync::mpsc;
+
+/// What reaches a core: an event of its own closed enum, or its armed deadline.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Input<E> {
+    /// Something happened (a decoded message, a liveliness change, a control request).
+    Event(E),
+    /// The time the core armed (see [`Core::wake_at`]) was reached.
+    Timer,
+}
+
+/// A sans-IO state machine: no clock, no socket, no lock, no `await`.
+///
+/// The runtime calls [`handle`](Core::handle) with the current time (a [`Duration`] since
+/// the daemon started, so tests pass simulated time) and carries out the commands pushed
+/// onto `out`, in order. After every call it asks [`wake_at`](Core::wake_at) for the one
+/// deadline the core has armed and delivers [`Input::Timer`] once that time has come.
+pub trait Core {
+    /// The closed set of events the core reacts to.
+    type Event;
+    /// What the core asks its runtime to do.
+    type Command;
+    /// Reacts to one input at time `now`.
+    fn handle(&mut self, now: Duration, input: Input<Self::Event>, out: &mut Vec<Self::Command>);
+    /// The armed deadline (none: wait for events only). A time in the past fires at once.
+    fn wake_at(&self) -> Option<Duration>;
+}
+
+/// Whether the loop goes on after a command.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Flow {
+    /// Keep going.
+    Continue,
+    /// Stop the loop (the core finished its work).
+    Stop,
+}
+
+/// Carries out a core's commands against the outside world (zenoh, files, the shared
+/// snapshot HTTP reads). Synchronous: zenoh's puts and declarations resolve at once, and
+/// a checkpoint is a short fsync'd write.
+pub trait Executor<C> {
+    /// The runtime's error.
+    type Error;
+    /// Carries out one command.
+    fn execute(&mut self, command: C) -> Result<Flow, Self::Error>;
+}
+
+/// The daemon's time origin: `now()` is the [`Duration`] since it started.
+#[derive(Debug, Clone, Copy)]
+pub struct Clock {
+    epoch: Instant,
+}
+
+impl Default for Clock {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Clock {
+    /// A clock starting now.
+    pub fn new() -> Self {
+        Self {
+            epoch: Instant::now(),
+        }
+    }
+    /// Time since the start.
+    pub fn now(&self) -> Duration {
+        self.epoch.elapsed()
+    }
+    /// The instant `at` after the start.
+    pub fn instant(&self, at: Duration) -> tokio::time::Instant {
+        (self.epoch + at).into()
+    }
+}
+
+/// Why [`drive`] returned.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Ended {
+    /// The shutdown future resolved.
+    Shutdown,
+    /// A command returned [`Flow::Stop`].
+    Finished,
+    /// Every event sender is gone.
+    Closed,
+}
+
+/// Runs `core` until `shutdown` resolves, a command stops the loop, or the event channel
+/// closes. Events are handled one at a time in arrival order; the timer fires when the
+/// core's armed deadline is reached and no event is waiting.
+pub async fn drive<C, X>(
+    core: &mut C,
+    exec: &mut X,
+    events: &mut mpsc::Receiver<C::Event>,
+    clock: Clock,
+    shutdown: impl Future<Output = ()>,
+) -> Result<Ended, X::Error>
+where
+    C: Core,
+    X: Executor<C::Command>,
+{
+    tokio::pin!(shutdown);
+    let mut out = Vec::new();
+    loop {
+        let wake = core.wake_at().map(|t| clock.instant(t));
+        let input = tokio::select! {
+            biased;
+            () = &mut shutdown => return Ok(Ended::Shutdown),
+            ev = events.recv() => match ev {
+                Some(ev) => Input::Event(ev),
+                None => return Ok(Ended::Closed),
+            },
+            () = sleep_until(wake) => Input::Timer,
+        };
+        core.handle(clock.now(), input, &mut out);
+        for command in out.drain(..) {
+            if exec.execute(command)? == Flow::Stop {
+                return Ok(Ended::Finished);
+            }
+        }
+    }
+}
+
+async fn sleep_until(at: Option<tokio::time::Instant>) {
+    match at {
+        Some(at) => tokio::time::sleep_until(at).await,
+        None => std::future::pending().await,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Counts events; arms a deadline 5 ms after each; stops at the third timer.
+    #[derive(Default)]
+    struct Counter {
+        seen: Vec<u32>,
+        timers: u32,
+        armed: Option<Duration>,
+    }
+
+    impl Core for Counter {
+        type Event = u32;
+        type Command = &'static str;
+        fn handle(&mut self, now: Duration, input: Input<u32>, out: &mut Vec<&'static str>) {
+            match input {
+                Input::Event(e) => {
+                    self.seen.push(e);
+                    self.armed = Some(now + Duration::from_millis(5));
+                    out.push("event");
+                }
+                Input::Timer => {
+                    self.timers += 1;
+                    self.armed = None;
+                    out.push(if self.timers == 1 { "stop" } else { "timer" });
+                }
+            }
+        }
+        fn wake_at(&self) -> Option<Duration> {
+            self.armed
+        }
+    }
+
+    struct Log(Vec<&'static str>);
+    impl Executor<&'static str> for Log {
+        type Error = std::convert::Infallible;
+        fn execute(&mut self, c: &'static str) -> Result<Flow, Self::Error> {
+            self.0.push(c);
+            Ok(if c == "stop" {
+                Flow::Stop
+            } else {
+                Flow::Continue
+            })
+        }
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn events_then_the_armed_deadline_then_stop() {
+        let (tx, mut rx) = mpsc::channel(4);
+        tx.send(1).await.unwrap();
+        tx.send(2).await.unwrap();
+        let mut core = Counter::default();
+        let mut log = Log(Vec::new());
+        let ended = drive(
+            &mut core,
+            &mut log,
+            &mut rx,
+            Clock::new(),
+            std::future::pending(),
+        )
+        .await
+        .unwrap();
+        assert_eq!(ended, Ended::Finished);
+        assert_eq!(core.seen, [1, 2]);
+        assert_eq!(log.0, ["event", "event", "stop"]);
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn shutdown_wins_and_a_closed_channel_ends_the_loop() {
+        let (tx, mut rx) = mpsc::channel::<u32>(4);
+        let mut core = Counter::default();
+        let mut log = Log(Vec::new());
+        let ended = drive(&mut core, &mut log, &mut rx, Clock::new(), async {})
+            .await
+            .unwrap();
+        assert_eq!(ended, Ended::Shutdown);
+        drop(tx);
+        let ended = drive(
+            &mut core,
+            &mut log,
+            &mut rx,
+            Clock::new(),
+            std::future::pending(),
+        )
+        .await
+        .unwrap();
+        assert_eq!(ended, Ended::Closed);
+        assert!(log.0.is_empty());
+    }
+}

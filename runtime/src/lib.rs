@@ -1,0 +1,30 @@
+//! What every netmarl daemon's runtime shares, written once.
+//!
+//! A daemon is a **core** and a **runtime** (ARCHITECTURE.md, "Cores and runtimes"). The
+//! core is a pure state machine implementing [`Core`]: events in, commands out, time a
+//! value passed in. This crate holds everything around it that the plant, the agents and
+//! the dashboard have in common:
+//!
+//! - [`drive`]: the one event loop (bounded channel of events, the core's armed deadline,
+//!   the shutdown future) and [`Executor`], the trait a daemon's command executor
+//!   implements;
+//! - [`events`]: the bounded queue zenoh callbacks feed, counting what a full queue drops;
+//! - [`session`]: open a zenoh session, or share the embedded run's, and close it in order;
+//! - [`http`]: the status server (`/healthz`, `/state`, `/metrics`) with graceful shutdown;
+//! - [`metrics`]: helpers over prometheus-client and the OpenMetrics content type;
+//! - [`data_dir`]: the rule by which a role claims its files in a data directory;
+//! - [`RuntimeError`]: the layer's error, keeping zenoh's error as its source.
+//!
+//! **Invariant: nothing here computes the algorithm or a round.** Round logic lives in the
+//! cores, which never see this crate's handles.
+
+pub mod data_dir;
+mod drive;
+mod error;
+pub mod events;
+pub mod http;
+pub mod metrics;
+pub mod session;
+
+pub use drive::{Clock, Core, Ended, Executor, Flow, Input, drive};
+pub use error::{RuntimeError, ZenohResult};

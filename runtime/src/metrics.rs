@@ -1,0 +1,55 @@
+//! Metric helpers over prometheus-client: values read from a view at scrape time become
+//! counters and gauges of a fresh registry, rendered as OpenMetrics.
+
+use axum::http::{StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use prometheus_client::encoding::text::encode;
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::gauge::Gauge;
+use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
+use prometheus_client::registry::Registry;
+
+/// The content type of what [`render`] writes (prometheus-client writes OpenMetrics:
+/// counters end in `_total` and the text ends in `# EOF`).
+pub const OPENMETRICS: &str = "application/openmetrics-text; version=1.0.0; charset=utf-8";
+
+/// Registers a counter holding `value`.
+pub fn counter(reg: &mut Registry, name: &str, help: &str, value: u64) {
+    let c = Counter::<u64>::default();
+    c.inc_by(value);
+    reg.register(name, help, c);
+}
+
+/// Registers an integer gauge holding `value`.
+pub fn gauge(reg: &mut Registry, name: &str, help: &str, value: i64) {
+    let g = Gauge::<i64>::default();
+    g.set(value);
+    reg.register(name, help, g);
+}
+
+/// Registers a float gauge holding `value`.
+pub fn gauge_f64(reg: &mut Registry, name: &str, help: &str, value: f64) {
+    let g = Gauge::<f64, std::sync::atomic::AtomicU64>::default();
+    g.set(value);
+    reg.register(name, help, g);
+}
+
+/// A histogram of durations in seconds: 0.5 ms to ~4 s in powers of two.
+pub fn seconds_histogram() -> Histogram {
+    Histogram::new(exponential_buckets(0.0005, 2.0, 14))
+}
+
+/// The registry as OpenMetrics text.
+pub fn render(reg: &Registry) -> Result<String, std::fmt::Error> {
+    let mut out = String::new();
+    encode(&mut out, reg)?;
+    Ok(out)
+}
+
+/// The registry as an HTTP response (500 if encoding fails).
+pub fn response(reg: &Registry) -> Response {
+    match render(reg) {
+        Ok(text) => (StatusCode::OK, [(header::CONTENT_TYPE, OPENMETRICS)], text).into_response(),
+        Err(_) => (StatusCode::INTERNAL_SERVER_ERROR, "encoding failed\n").into_response(),
+    }
+}

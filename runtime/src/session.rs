@@ -1,0 +1,113 @@
+//! A daemon's zenoh session: its own, or the one an embedded run shares between roles.
+
+use protocol::NetOptions;
+use protocol::zenoh;
+
+use crate::error::{RuntimeError, ZenohResult};
+
+/// The session a daemon runs on, and whether closing it is the daemon's job.
+#[derive(Debug)]
+pub struct SessionHandle {
+    session: zenoh::Session,
+    owned: bool,
+}
+
+impl SessionHandle {
+    /// Shares `shared` (an embedded run's session, closed by the run) or opens one from
+    /// `net`, first checking that every listen endpoint is free.
+    pub async fn open(
+        net: &NetOptions,
+        shared: Option<&zenoh::Session>,
+    ) -> Result<Self, RuntimeError> {
+        if let Some(s) = shared {
+            return Ok(Self {
+                session: s.clone(),
+                owned: false,
+            });
+        }
+        for endpoint in &net.listen {
+            check_free(endpoint)?;
+        }
+        let session = zenoh::open(protocol::zenoh_config(net)?)
+            .await
+            .zenoh("open a session")?;
+        Ok(Self {
+            session,
+            owned: true,
+        })
+    }
+
+    /// The session.
+    pub fn session(&self) -> &zenoh::Session {
+        &self.session
+    }
+
+    /// Closes the session if the daemon opened it (a shared one belongs to its run).
+    /// Call it after every publisher, subscriber, queryable and token is undeclared.
+    pub async fn close(self) -> Result<(), RuntimeError> {
+        if self.owned {
+            self.session.close().await.zenoh("close the session")?;
+        }
+        Ok(())
+    }
+}
+
+/// Fails with [`RuntimeError::PortInUse`] when `endpoint` (`tcp/host:port` or
+/// `quic/host:port`, zenoh options after `?` or `#` ignored) names a port another process
+/// holds. Port 0, other protocols and names that do not resolve are left to zenoh.
+pub fn check_free(endpoint: &str) -> Result<(), RuntimeError> {
+    let Some((proto, rest)) = endpoint.split_once('/') else {
+        return Ok(());
+    };
+    let addr = rest.split(['?', '#']).next().unwrap_or(rest);
+    let Ok(addr) = addr.parse::<std::net::SocketAddr>() else {
+        return Ok(());
+    };
+    if addr.port() == 0 {
+        return Ok(());
+    }
+    let taken = match proto {
+        "tcp" => std::net::TcpListener::bind(addr).is_err_and(in_use),
+        "quic" | "udp" => std::net::UdpSocket::bind(addr).is_err_and(in_use),
+        _ => false,
+    };
+    if taken {
+        return Err(RuntimeError::PortInUse {
+            endpoint: endpoint.to_owned(),
+        });
+    }
+    Ok(())
+}
+
+fn in_use(e: std::io::Error) -> bool {
+    e.kind() == std::io::ErrorKind::AddrInUse
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_taken_port_is_named_and_a_free_one_passes() {
+        let held = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        let port = held.local_addr().unwrap().port();
+        let endpoint = format!("tcp/127.0.0.1:{port}#bind=127.0.0.1:{port}");
+        let err = check_free(&endpoint).unwrap_err();
+        assert!(
+            err.to_string().starts_with(&endpoint) && err.to_string().contains("in use"),
+            "{err}"
+        );
+        drop(held);
+        check_free(&endpoint).unwrap();
+        check_free("tcp/127.0.0.1:0").unwrap();
+        check_free("tcp/localhost:7447").unwrap();
+    }
+
+    #[test]
+    fn a_taken_udp_port_blocks_quic() {
+        let held = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        let port = held.local_addr().unwrap().port();
+        assert!(check_free(&format!("quic/127.0.0.1:{port}")).is_err());
+        assert!(check_free(&format!("tcp/127.0.0.1:{port}")).is_ok());
+    }
+}
