@@ -158,11 +158,11 @@ mod tests {
 #[derive(Debug, Error)]
 pub enum SpecError {
     /// Zenoh refused the query.
-    #[error("zenoh: {0}")]
-    Zenoh(String),
-    /// A reply that is not a run spec of this protocol version.
+    #[error("zenoh: cannot query the run spec")]
+    Zenoh(#[source] zenoh::Error),
+    /// A reply that is not a valid run spec of this protocol version for this run.
     #[error("run spec: {0}")]
-    Invalid(String),
+    Invalid(#[from] crate::BadSpec),
     /// Nobody answered in time.
     #[error("no plant answered on {key} within {timeout:?}")]
     Timeout {
@@ -173,7 +173,9 @@ pub enum SpecError {
     },
 }
 
-/// Fetches the run spec from the plant's queryable, retrying until `timeout`.
+/// Fetches the run spec from the plant's queryable, retrying until `timeout`. The first
+/// reply goes through [`crate::decode_spec`]: a refused spec ends the wait at once (a
+/// plant of another version or run will not change its mind).
 pub async fn fetch_spec(
     session: &zenoh::Session,
     keys: &crate::Keys,
@@ -181,24 +183,19 @@ pub async fn fetch_spec(
 ) -> Result<crate::RunSpec, SpecError> {
     use std::time::{Duration, Instant};
     let started = Instant::now();
+    let run = keys
+        .prefix()
+        .strip_prefix("netmarl/")
+        .expect("keys are under netmarl/");
     loop {
         let replies = session
             .get(keys.spec())
             .timeout(Duration::from_millis(500))
             .await
-            .map_err(|e| SpecError::Zenoh(e.to_string()))?;
+            .map_err(SpecError::Zenoh)?;
         while let Ok(reply) = replies.recv_async().await {
             if let Ok(sample) = reply.result() {
-                let spec: crate::RunSpec = serde_json::from_slice(&sample.payload().to_bytes())
-                    .map_err(|e| SpecError::Invalid(format!("undecodable: {e}")))?;
-                if spec.v != crate::PROTOCOL_VERSION {
-                    return Err(SpecError::Invalid(format!(
-                        "protocol version {} (this build speaks {})",
-                        spec.v,
-                        crate::PROTOCOL_VERSION
-                    )));
-                }
-                return Ok(spec);
+                return Ok(crate::decode_spec(&sample.payload().to_bytes(), run)?);
             }
         }
         if started.elapsed() > timeout {

@@ -3,7 +3,9 @@
 //! Every message carries the protocol version `v`. Decoders check, in order: size cap,
 //! shape, version, sender id in the key == id in the payload, addressee, dimensions
 //! from the run spec, finiteness, and the round window. A failure is a [`Reject`] reason,
-//! counted in [`RejectCounters`]; a rejected message is never used.
+//! counted in [`RejectCounters`]; a rejected message is never used. Replies go the same
+//! way: [`decode_spec`] (the plant's run spec, checked as a run: run id, configuration,
+//! timing), [`decode_control_reply`], and [`crate::view::decode_state`] (an agent's state).
 //!
 //! Two encodings. The per-round messages ([`PlantMsg`], [`RewardMsg`], [`ActionMsg`],
 //! [`GossipMsg`]) are binary ([`encode_round`], postcard: f64 as its 8 bytes, so exact
@@ -35,6 +37,56 @@ pub struct Timing {
     pub start_timeout_ms: u64,
 }
 
+/// Longest deadline, period or start timeout a run spec may ask for (one hour): a larger
+/// value is a typo, and it is added to clock readings.
+pub const TIMING_MS_MAX: u64 = 3_600_000;
+
+/// A [`Timing`] no run can keep.
+#[derive(Clone, Debug, Error, PartialEq, Eq)]
+pub enum TimingError {
+    /// Agents answer after their gossip wait, so the plant must wait longer.
+    #[error(
+        "action_deadline_ms ({action}) must exceed gossip_deadline_ms ({gossip}): agents answer after their gossip wait"
+    )]
+    ActionNotAfterGossip {
+        /// The gossip deadline, ms.
+        gossip: u64,
+        /// The action deadline, ms.
+        action: u64,
+    },
+    /// A value over [`TIMING_MS_MAX`].
+    #[error("{field} = {value} is over {TIMING_MS_MAX} ms")]
+    TooLong {
+        /// The field.
+        field: &'static str,
+        /// Its value, ms.
+        value: u64,
+    },
+}
+
+impl Timing {
+    /// Checks that a run can keep this timing.
+    pub fn validate(&self) -> Result<(), TimingError> {
+        for (field, value) in [
+            ("gossip_deadline_ms", self.gossip_deadline_ms),
+            ("action_deadline_ms", self.action_deadline_ms),
+            ("period_ms", self.period_ms),
+            ("start_timeout_ms", self.start_timeout_ms),
+        ] {
+            if value > TIMING_MS_MAX {
+                return Err(TimingError::TooLong { field, value });
+            }
+        }
+        if self.action_deadline_ms <= self.gossip_deadline_ms {
+            return Err(TimingError::ActionNotAfterGossip {
+                gossip: self.gossip_deadline_ms,
+                action: self.action_deadline_ms,
+            });
+        }
+        Ok(())
+    }
+}
+
 impl Default for Timing {
     fn default() -> Self {
         Self {
@@ -60,6 +112,50 @@ pub struct RunSpec {
     pub timing: Timing,
     /// Agents checkpoint every this many rounds.
     pub checkpoint_every: u64,
+}
+
+/// A run spec refused: the counted reason, and for people what exactly.
+#[derive(Clone, Debug, Error, PartialEq, Eq)]
+#[error("{reason}: {detail}")]
+pub struct BadSpec {
+    /// The reason, as counted.
+    pub reason: Reject,
+    /// What exactly (`n = 1 is out of range: 2 <= n <= 1000`, ...).
+    pub detail: String,
+}
+
+impl BadSpec {
+    fn new(reason: Reject, detail: impl Into<String>) -> Self {
+        Self {
+            reason,
+            detail: detail.into(),
+        }
+    }
+}
+
+impl RunSpec {
+    /// Checks what a run needs beyond the shape: this protocol version, a run id usable
+    /// as a key prefix, a valid configuration, a timing a run can keep, a checkpoint
+    /// interval of at least one round.
+    pub fn validate(&self) -> Result<(), BadSpec> {
+        if self.v != PROTOCOL_VERSION {
+            return Err(BadSpec::new(
+                Reject::Version,
+                format!(
+                    "protocol version {} (this build speaks {PROTOCOL_VERSION})",
+                    self.v
+                ),
+            ));
+        }
+        crate::Keys::new(&self.run).map_err(|e| BadSpec::new(Reject::Sender, e.to_string()))?;
+        let invalid = |e: &dyn std::fmt::Display| BadSpec::new(Reject::Invalid, e.to_string());
+        self.config.validate().map_err(|e| invalid(&e))?;
+        self.timing.validate().map_err(|e| invalid(&e))?;
+        if self.checkpoint_every == 0 {
+            return Err(invalid(&"checkpoint_every must be at least 1"));
+        }
+        Ok(())
+    }
 }
 
 /// What the plant publishes on its `plant` key.
@@ -270,11 +366,14 @@ pub enum Reject {
     /// Round ahead of the window.
     #[error("future round")]
     Future,
+    /// A value out of its allowed range (a run spec's configuration or timing).
+    #[error("invalid value")]
+    Invalid,
 }
 
 impl Reject {
     /// Every reason, in counter order.
-    pub const ALL: [Reject; 9] = [
+    pub const ALL: [Reject; 10] = [
         Reject::TooLarge,
         Reject::Malformed,
         Reject::Version,
@@ -284,6 +383,7 @@ impl Reject {
         Reject::NonFinite,
         Reject::Stale,
         Reject::Future,
+        Reject::Invalid,
     ];
 
     /// Metric label.
@@ -298,6 +398,7 @@ impl Reject {
             Self::NonFinite => "non_finite",
             Self::Stale => "stale",
             Self::Future => "future",
+            Self::Invalid => "invalid",
         }
     }
 
@@ -308,7 +409,7 @@ impl Reject {
 
 /// Rejections counted by reason (lock-free; shared between zenoh callbacks and readers).
 #[derive(Debug, Default)]
-pub struct RejectCounters([AtomicU64; 9]);
+pub struct RejectCounters([AtomicU64; Reject::ALL.len()]);
 
 impl RejectCounters {
     /// Counts one rejection.
@@ -353,7 +454,7 @@ fn parse_round<'a, T: Deserialize<'a>>(bytes: &'a [u8], cap: usize) -> Result<T,
     }
 }
 
-fn parse<'a, T: Deserialize<'a>>(bytes: &'a [u8], cap: usize) -> Result<T, Reject> {
+pub(crate) fn parse<'a, T: Deserialize<'a>>(bytes: &'a [u8], cap: usize) -> Result<T, Reject> {
     if bytes.len() > cap {
         return Err(Reject::TooLarge);
     }
@@ -372,7 +473,7 @@ fn parse<'a, T: Deserialize<'a>>(bytes: &'a [u8], cap: usize) -> Result<T, Rejec
     })
 }
 
-fn version(v: u32) -> Result<(), Reject> {
+pub(crate) fn version(v: u32) -> Result<(), Reject> {
     if v == PROTOCOL_VERSION {
         Ok(())
     } else {
@@ -380,7 +481,7 @@ fn version(v: u32) -> Result<(), Reject> {
     }
 }
 
-fn finite(xs: impl IntoIterator<Item = f64>) -> Result<(), Reject> {
+pub(crate) fn finite(xs: impl IntoIterator<Item = f64>) -> Result<(), Reject> {
     if xs.into_iter().all(f64::is_finite) {
         Ok(())
     } else {
@@ -522,6 +623,39 @@ pub fn decode_plant_status(bytes: &[u8], n: usize) -> Result<PlantStatusMsg, Rej
 /// Decodes a control request.
 pub fn decode_control(bytes: &[u8]) -> Result<ControlRequest, Reject> {
     let msg: ControlRequest = parse(bytes, 256)?;
+    version(msg.v)?;
+    Ok(msg)
+}
+
+/// Largest run spec accepted, bytes: zenoh's largest message (an explicit edge list of a
+/// thousand agents fits).
+pub const SPEC_BYTES_MAX: usize = 1 << 20;
+
+/// Decodes the run spec the plant served for run `run`: size cap, shape, then
+/// [`RunSpec::validate`], and the run id must be the one asked for.
+pub fn decode_spec(bytes: &[u8], run: &str) -> Result<RunSpec, BadSpec> {
+    let spec: RunSpec = parse(bytes, SPEC_BYTES_MAX).map_err(|r| {
+        BadSpec::new(
+            r,
+            match r {
+                Reject::TooLarge => format!("{} bytes, over {SPEC_BYTES_MAX}", bytes.len()),
+                _ => "not a run spec of this protocol".to_owned(),
+            },
+        )
+    })?;
+    spec.validate()?;
+    if spec.run != run {
+        return Err(BadSpec::new(
+            Reject::Sender,
+            format!("run {:?}, asked for {run:?}", spec.run),
+        ));
+    }
+    Ok(spec)
+}
+
+/// Decodes the plant's answer to a control request.
+pub fn decode_control_reply(bytes: &[u8]) -> Result<ControlReply, Reject> {
+    let msg: ControlReply = parse(bytes, 256)?;
     version(msg.v)?;
     Ok(msg)
 }
@@ -686,5 +820,71 @@ mod tests {
         counters.count(Reject::Stale);
         assert_eq!(counters.total(), 2);
         assert!(counters.snapshot().contains(&("stale", 2)));
+    }
+
+    fn spec() -> RunSpec {
+        RunSpec {
+            v: PROTOCOL_VERSION,
+            run: "r-1".into(),
+            config: RunConfig {
+                n: 4,
+                ..RunConfig::default()
+            },
+            timing: Timing::default(),
+            checkpoint_every: 10,
+        }
+    }
+
+    fn spec_reason(edit: impl FnOnce(&mut RunSpec)) -> Option<Reject> {
+        let mut s = spec();
+        edit(&mut s);
+        decode_spec(&encode(&s), "r-1").err().map(|e| e.reason)
+    }
+
+    #[test]
+    fn a_run_spec_is_checked_as_a_run() {
+        assert_eq!(decode_spec(&encode(&spec()), "r-1").unwrap(), spec());
+        assert_eq!(spec_reason(|s| s.v += 1), Some(Reject::Version));
+        assert_eq!(spec_reason(|s| s.run = "a/b".into()), Some(Reject::Sender));
+        assert_eq!(spec_reason(|s| s.run = "r-2".into()), Some(Reject::Sender));
+        assert_eq!(spec_reason(|s| s.config.n = 1), Some(Reject::Invalid));
+        assert_eq!(
+            spec_reason(|s| s.checkpoint_every = 0),
+            Some(Reject::Invalid)
+        );
+        assert_eq!(
+            spec_reason(|s| s.timing.action_deadline_ms = s.timing.gossip_deadline_ms),
+            Some(Reject::Invalid)
+        );
+        assert_eq!(
+            spec_reason(|s| s.timing.period_ms = TIMING_MS_MAX + 1),
+            Some(Reject::Invalid)
+        );
+        let err = decode_spec(b"{}", "r-1").unwrap_err();
+        assert_eq!(err.reason, Reject::Malformed);
+        let err = decode_spec(&vec![b' '; SPEC_BYTES_MAX + 1], "r-1").unwrap_err();
+        assert_eq!(err.reason, Reject::TooLarge);
+        // What a person reads names the field.
+        let mut bad = spec();
+        bad.config.n = 1;
+        let text = decode_spec(&encode(&bad), "r-1").unwrap_err().to_string();
+        assert!(text.starts_with("invalid value: n = 1"), "{text}");
+    }
+
+    #[test]
+    fn a_control_reply_is_versioned_and_capped() {
+        let ok = ControlReply {
+            v: PROTOCOL_VERSION,
+            paused: true,
+            round: 7,
+        };
+        assert_eq!(decode_control_reply(&encode(&ok)).unwrap(), ok);
+        let old = ControlReply {
+            v: PROTOCOL_VERSION - 1,
+            ..ok.clone()
+        };
+        assert_eq!(decode_control_reply(&encode(&old)), Err(Reject::Version));
+        assert_eq!(decode_control_reply(b"{\"v\":2}"), Err(Reject::Malformed));
+        assert_eq!(decode_control_reply(&[b' '; 300]), Err(Reject::TooLarge));
     }
 }

@@ -5,9 +5,10 @@
 
 use proptest::prelude::*;
 use protocol::{
-    ActionMsg, GossipMsg, PROTOCOL_VERSION, PlantMsg, Reject, RewardMsg, Window, decode_action,
-    decode_control, decode_gossip, decode_plant, decode_plant_status, decode_reward,
-    decode_telemetry, encode_round,
+    ActionMsg, AgentView, GossipMsg, PROTOCOL_VERSION, PlantMsg, Reject, RewardMsg, Window,
+    decode_action, decode_control, decode_control_reply, decode_gossip, decode_plant,
+    decode_plant_status, decode_reward, decode_spec, decode_state, decode_telemetry, encode,
+    encode_round,
 };
 
 fn cases() -> u32 {
@@ -66,6 +67,15 @@ proptest! {
         let _ = decode_telemetry(&bytes, from, n);
         let _ = decode_plant_status(&bytes, n);
         let _ = decode_control(&bytes);
+        if let Ok(m) = decode_control_reply(&bytes) {
+            prop_assert_eq!(m.v, PROTOCOL_VERSION);
+        }
+        if let Ok(v) = decode_state(&bytes, from, n, k) {
+            prop_assert!(v.id == from && from < n && v.w.len() == k);
+        }
+        if let Ok(spec) = decode_spec(&bytes, "r") {
+            prop_assert!(spec.run == "r" && spec.config.validate().is_ok());
+        }
     }
 
     #[test]
@@ -134,5 +144,51 @@ proptest! {
         let me = agent % 3;
         let ok = agent == key && key == me && xs[3].is_finite();
         prop_assert_eq!(decode_reward(&encode_round(&rew), key, me).is_ok(), ok);
+    }
+
+}
+
+proptest! {
+    // A quarter of the cases: each is a JSON round trip of a whole state.
+    #![proptest_config(ProptestConfig::with_cases(cases() / 4))]
+
+    /// An agent's state with arbitrary (often wrong) fields: accepted exactly when it meets
+    /// the contract.
+    #[test]
+    fn well_formed_states_are_accepted_exactly_when_they_meet_the_contract(
+        (id, key) in (0usize..7, 0usize..7).prop_flat_map(|(id, key)| (
+            Just(id), prop_oneof![4 => Just(id), 1 => Just(key)],
+        )),
+        degree in prop_oneof![4 => 0usize..6, 1 => 0usize..100],
+        len_w in prop_oneof![4 => Just(5usize), 1 => 0usize..9],
+        len_theta in prop_oneof![4 => Just(marl_core::env::POLICY_FEATURES), 1 => 0usize..9],
+        xs in proptest::collection::vec(any_f64(), 4),
+        ids in proptest::collection::vec(prop_oneof![8 => 0usize..6, 1 => 6usize..9], 0..8),
+    ) {
+        let (n, k) = (6, 5);
+        let view = AgentView {
+            id,
+            degree,
+            w: vec![xs[0]; len_w],
+            theta: vec![xs[1]; len_theta],
+            mu: xs[2],
+            weights: ids.iter().map(|&j| (j, xs[3])).collect(),
+            neighbours: ids.clone(),
+            ..AgentView::default()
+        };
+        // JSON cannot carry a non-finite number: such a view does not even encode to a
+        // number, and is refused as malformed.
+        let nums = [xs[0], xs[1], xs[2], xs[3]];
+        let used = [len_w > 0, len_theta > 0, true, !ids.is_empty()];
+        let finite = nums.iter().zip(used).all(|(x, u)| !u || x.is_finite());
+        let ok = id == key && key < n
+            && len_w == k && len_theta == marl_core::env::POLICY_FEATURES
+            && degree < n && ids.len() <= n && ids.iter().all(|&j| j < n)
+            && finite;
+        let got = decode_state(&encode(&view), key, n, k);
+        prop_assert_eq!(got.is_ok(), ok, "{:?}", got);
+        if let Ok(v) = got {
+            prop_assert_eq!(v, view);
+        }
     }
 }
