@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """A vectorized numpy implementation of one round of marl-core's NetworkedSim::step.
 
-The baseline of `bench/core.py`: the same per-round math as marl-core (DESIGN.md section 2),
+The baseline of `bench/core.py`: the same per-round math as marl-core (docs/ALGORITHM.md),
 written the way a numpy user would write it: arrays over agents, float64, buffers allocated
 once, no Python loop over agents. One round:
 

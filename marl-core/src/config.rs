@@ -12,7 +12,7 @@ use thiserror::Error;
 /// Upper bound on the number of agents a run may have (everything is sized from `n`).
 pub const MAX_AGENTS: usize = 1000;
 
-/// Sign convention of the rewards (DESIGN.md §2).
+/// Sign convention of the rewards (docs/ALGORITHM.md).
 ///
 /// The paper writes `R_i = k0 + ka*a_i^2 + ks*s^2` with positive coefficients and says
 /// "maximize", which is unbounded; `Cost` negates it so the agents regulate the state.
@@ -35,7 +35,7 @@ impl RewardSign {
     }
 }
 
-/// Critic feature map (DESIGN.md §2, "Presets").
+/// Critic feature map (docs/ALGORITHM.md, "Critic presets").
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum CriticPreset {
@@ -45,7 +45,7 @@ pub enum CriticPreset {
     Compat,
 }
 
-/// Actor step (DESIGN.md §2).
+/// Actor step (docs/ALGORITHM.md).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum ActorKind {
@@ -67,7 +67,7 @@ pub enum WeightRule {
     Metropolis,
 }
 
-/// How an agent combines its own `wt` with the ones it heard (DESIGN.md §5).
+/// How an agent combines its own `wt` with the ones it heard (docs/ALGORITHM.md, "Consensus weights"; robust rules in docs/SECURITY.md).
 ///
 /// `weighted` is the paper's (8) with the [`WeightRule`]. The robust rules work per
 /// coordinate over the m + 1 values (its own and the m heard): `trimmed:F` drops the F

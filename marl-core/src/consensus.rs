@@ -116,7 +116,7 @@ pub fn median(own: &DVector<f64>, others: &[&DVector<f64>]) -> DVector<f64> {
     })
 }
 
-/// Disagreement `sqrt(1/N * sum_i ||w_i - mean w||^2)` (CHAOS.md) and `max_i ||w_i - mean w||`.
+/// Disagreement `sqrt(1/N * sum_i ||w_i - mean w||^2)` (what the chaos report and the dashboard call disagreement) and `max_i ||w_i - mean w||`.
 pub fn disagreement(ws: &[&DVector<f64>]) -> (f64, f64) {
     let n = ws.len() as f64;
     let mut mean = ws[0].clone() * 0.0;

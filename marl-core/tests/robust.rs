@@ -1,4 +1,4 @@
-//! One misbehaving agent against the mixing rules (DESIGN.md §5, SECURITY.md).
+//! One misbehaving agent against the mixing rules (docs/SECURITY.md).
 //!
 //! Agent 7 of 8 (full graph) learns honestly but sends `-10 × wt` — large and
 //! sign-flipped — to every neighbour every round. With the paper's weighted mixing the
