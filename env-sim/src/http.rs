@@ -1,89 +1,119 @@
-//! `/healthz`, `/metrics` (Prometheus text) and `/state` (JSON) of the plant.
+//! What the plant shows on `/state` (the view as JSON) and `/metrics` (OpenMetrics),
+//! served by `runtime::http`.
 
-use std::net::SocketAddr;
-use std::sync::Arc;
+use std::sync::Mutex;
 
-use axum::Router;
-use axum::extract::State;
-use axum::http::{StatusCode, header};
-use axum::response::IntoResponse;
-use axum::routing::get;
-use prometheus_client::encoding::text::encode;
-use prometheus_client::metrics::counter::Counter;
-use prometheus_client::metrics::gauge::Gauge;
+use prometheus_client::metrics::histogram::Histogram;
 use prometheus_client::registry::Registry;
+use protocol::RejectCounters;
+use runtime::metrics::{counter, gauge, seconds_histogram};
 
-use crate::Shared;
+use crate::core::PlantSnapshot;
 
-pub(crate) async fn serve(
-    addr: SocketAddr,
-    shared: Arc<Shared>,
-) -> std::io::Result<tokio::task::JoinHandle<()>> {
-    let listener = tokio::net::TcpListener::bind(addr).await?;
-    let app = Router::new()
-        .route("/healthz", get(|| async { "ok\n" }))
-        .route("/state", get(state))
-        .route("/metrics", get(metrics))
-        .with_state(shared);
-    Ok(tokio::spawn(async move {
-        if let Err(e) = axum::serve(listener, app).await {
-            tracing::warn!("plant http server stopped: {e}");
+/// The plant's status: the core's last snapshot (replaced by the executor), the
+/// decoder's rejections (counted by the action callback) and the wait histogram.
+#[derive(Debug)]
+pub(crate) struct PlantStatus {
+    snapshot: Mutex<PlantSnapshot>,
+    /// Actions the decoder refused (size, shape, version, sender, finiteness).
+    pub(crate) rejects: RejectCounters,
+    /// Time spent collecting a round's actions.
+    pub(crate) wait_seconds: Histogram,
+}
+
+impl PlantStatus {
+    pub(crate) fn new(snapshot: PlantSnapshot) -> Self {
+        Self {
+            snapshot: Mutex::new(snapshot),
+            rejects: RejectCounters::default(),
+            wait_seconds: seconds_histogram(),
         }
-    }))
+    }
+
+    pub(crate) fn snapshot(&self) -> PlantSnapshot {
+        self.snapshot.lock().expect("snapshot lock").clone()
+    }
+
+    pub(crate) fn replace(&self, snapshot: PlantSnapshot) {
+        *self.snapshot.lock().expect("snapshot lock") = snapshot;
+    }
 }
 
-async fn state(State(sh): State<Arc<Shared>>) -> impl IntoResponse {
-    ([(header::CONTENT_TYPE, "application/json")], sh.view_json())
-}
+impl runtime::http::Status for PlantStatus {
+    fn state_json(&self) -> String {
+        serde_json::to_string(&self.snapshot().view).expect("view serialises")
+    }
 
-async fn metrics(State(sh): State<Arc<Shared>>) -> impl IntoResponse {
-    (
-        [(
-            header::CONTENT_TYPE,
-            "application/openmetrics-text; version=1.0.0; charset=utf-8",
-        )],
-        render(&sh),
-    )
-}
-
-fn render(sh: &Shared) -> (StatusCode, String) {
-    let v = sh.view.lock().expect("view lock").clone();
-    let mut reg = Registry::default();
-    let rounds = Counter::<u64>::default();
-    rounds.inc_by(v.rounds_run);
-    reg.register(
-        "netmarl_plant_rounds",
-        "Rounds applied by this process",
-        rounds,
-    );
-    let missing = Counter::<u64>::default();
-    missing.inc_by(v.missing_actions);
-    reg.register(
-        "netmarl_plant_missing_actions",
-        "Actions missing at the deadline (actuator read 0)",
-        missing,
-    );
-    let rejected = Counter::<u64>::default();
-    rejected.inc_by(sh.rejects.total());
-    reg.register(
-        "netmarl_plant_rejected_messages",
-        "Action messages rejected",
-        rejected,
-    );
-    let round = Gauge::<i64>::default();
-    round.set(v.round as i64);
-    reg.register("netmarl_plant_round", "Round being collected", round);
-    reg.register(
-        "netmarl_plant_action_wait_seconds",
-        "Time spent collecting a round's actions",
-        sh.wait_seconds.clone(),
-    );
-    let mut out = String::new();
-    if encode(&mut out, &reg).is_err() {
-        return (
-            StatusCode::INTERNAL_SERVER_ERROR,
-            String::from("encoding failed\n"),
+    fn metrics(&self, reg: &mut Registry) {
+        let s = self.snapshot();
+        let v = &s.view;
+        counter(
+            reg,
+            "netmarl_plant_rounds",
+            "Rounds applied by this process",
+            v.rounds_run,
+        );
+        counter(
+            reg,
+            "netmarl_plant_missing_actions",
+            "Actions missing at the deadline (actuator read 0)",
+            v.missing_actions,
+        );
+        counter(
+            reg,
+            "netmarl_plant_rejected_messages",
+            "Action messages rejected",
+            self.rejects.total() + s.rejects.total(),
+        );
+        gauge(
+            reg,
+            "netmarl_plant_round",
+            "Round being collected",
+            v.round as i64,
+        );
+        reg.register(
+            "netmarl_plant_action_wait_seconds",
+            "Time spent collecting a round's actions",
+            self.wait_seconds.clone(),
         );
     }
-    (StatusCode::OK, out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::{PlantView, WindowRejects};
+    use runtime::http::Status;
+
+    #[test]
+    fn metrics_keep_their_names_and_merge_both_rejection_counts() {
+        let status = PlantStatus::new(PlantSnapshot {
+            view: PlantView {
+                rounds_run: 7,
+                missing_actions: 2,
+                round: 9,
+                ..PlantView::default()
+            },
+            rejects: WindowRejects {
+                stale: 3,
+                future: 1,
+            },
+        });
+        status.rejects.count(protocol::Reject::Malformed);
+        status.wait_seconds.observe(0.01);
+        let mut reg = Registry::default();
+        status.metrics(&mut reg);
+        let text = runtime::metrics::render(&reg).unwrap();
+        for line in [
+            "netmarl_plant_rounds_total 7",
+            "netmarl_plant_missing_actions_total 2",
+            "netmarl_plant_rejected_messages_total 5",
+            "netmarl_plant_round 9",
+            "netmarl_plant_action_wait_seconds_count 1",
+        ] {
+            assert!(text.contains(line), "{line} in\n{text}");
+        }
+        let state: PlantView = serde_json::from_str(&status.state_json()).unwrap();
+        assert_eq!(state.rounds_run, 7);
+    }
 }

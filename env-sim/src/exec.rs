@@ -1,0 +1,95 @@
+//! The plant's command executor: carries out what [`PlantCore`](crate::PlantCore) asks,
+//! against zenoh, the checkpoint file, the HTTP snapshot and the log.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use protocol::checkpoint;
+use protocol::zenoh::Wait;
+use runtime::{Executor, Flow, RuntimeError, ZenohResult};
+use tracing::{debug, info, warn};
+
+use crate::CHECKPOINT_FORMAT;
+use crate::core::{Command, LogLine};
+use crate::declare::{Pending, Publishers};
+use crate::http::PlantStatus;
+
+/// The handles the plant's commands act on.
+pub(crate) struct Exec {
+    pub(crate) pubs: Publishers,
+    pub(crate) pending: Arc<Pending>,
+    pub(crate) status: Arc<PlantStatus>,
+    pub(crate) control_key: String,
+    pub(crate) ckpt_path: PathBuf,
+}
+
+impl Executor<Command> for Exec {
+    type Error = RuntimeError;
+
+    fn execute(&mut self, command: Command) -> Result<Flow, RuntimeError> {
+        match command {
+            Command::Plant(msg) => self
+                .pubs
+                .plant
+                .put(protocol::encode_round(&msg))
+                .wait()
+                .zenoh("publish plant")?,
+            Command::Reward(msg) => self.pubs.rewards[msg.agent]
+                .put(protocol::encode_round(&msg))
+                .wait()
+                .zenoh(format!("publish reward {}", msg.agent))?,
+            Command::Status(msg) => self
+                .pubs
+                .status
+                .put(protocol::encode(&msg))
+                .wait()
+                .zenoh("publish plant status")?,
+            Command::Checkpoint(ck) => {
+                checkpoint::save(&self.ckpt_path, CHECKPOINT_FORMAT, ck.round, &*ck)?
+            }
+            Command::Reply { id, reply } => {
+                // A query the bounded map already dropped has ended unanswered.
+                if let Some(q) = self.pending.take(id) {
+                    if let Err(e) = q
+                        .reply(self.control_key.clone(), protocol::encode(&reply))
+                        .wait()
+                    {
+                        warn!("control reply failed: {e}");
+                    }
+                }
+            }
+            Command::View(snapshot) => self.status.replace(*snapshot),
+            Command::ActionWait(waited) => self.status.wait_seconds.observe(waited.as_secs_f64()),
+            Command::Log(line) => log(line),
+            Command::Finished => return Ok(Flow::Stop),
+        }
+        Ok(Flow::Continue)
+    }
+}
+
+fn log(line: LogLine) {
+    match line {
+        LogLine::Starting { ready, n, round } => info!(ready, n, round, "plant starting"),
+        LogLine::Paused { round } => info!(round, "paused"),
+        LogLine::Resumed { round } => info!(round, "resumed"),
+        LogLine::Control { command, paused } => info!(?command, paused, "control request"),
+        LogLine::Progress {
+            round,
+            rounds_per_second,
+            reward_window,
+            missing_actions,
+            alive,
+            n,
+        } => info!(
+            "round {round}: {rounds_per_second:.0} rounds/s, averaged reward {reward_window:.4} (last 100 rounds), missing actions {missing_actions}, agents alive {alive}/{n}"
+        ),
+        // Expected right after a restart (agents and plant resyncing): not a warning.
+        LogLine::OutOfWindow { reason, count } => debug!(
+            reason = reason.as_str(),
+            count, "action outside the round window: {reason}"
+        ),
+        LogLine::Finished { round, rounds_run } => {
+            info!(round, rounds_run, "plant finished its rounds")
+        }
+    }
+}
