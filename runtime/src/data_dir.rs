@@ -65,7 +65,11 @@ pub fn stamp_path(dir: &Path, role: &str) -> PathBuf {
 
 /// The files of `role` in `dir` (names starting with `<role>.`).
 pub fn role_files(dir: &Path, role: &str) -> Result<Vec<PathBuf>, DataDirError> {
-    let prefix = format!("{role}.");
+    files_with_prefix(dir, &format!("{role}."))
+}
+
+/// The files in `dir` whose names start with `prefix`, sorted.
+fn files_with_prefix(dir: &Path, prefix: &str) -> Result<Vec<PathBuf>, DataDirError> {
     let entries = match std::fs::read_dir(dir) {
         Ok(e) => e,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
@@ -77,7 +81,7 @@ pub fn role_files(dir: &Path, role: &str) -> Result<Vec<PathBuf>, DataDirError> 
         if path
             .file_name()
             .and_then(|f| f.to_str())
-            .is_some_and(|f| f.starts_with(&prefix))
+            .is_some_and(|f| f.starts_with(prefix))
             && path.is_file()
         {
             files.push(path);
@@ -91,18 +95,71 @@ pub fn role_files(dir: &Path, role: &str) -> Result<Vec<PathBuf>, DataDirError> 
 pub fn claim(dir: &Path, role: &str, spec: &RunSpec, fresh: bool) -> Result<(), DataDirError> {
     std::fs::create_dir_all(dir).map_err(io(dir))?;
     let files = role_files(dir, role)?;
+    settle(dir, role, files, &stamp_path(dir, role), spec, fresh)
+}
+
+/// Claims one file of `role` and its companions (its name followed by `-` or `.`, such as
+/// SQLite's `-wal` and `-shm`) by the same rule, leaving the role's other files alone.
+/// The stamp is the role's (`<role>.spec.json`) when the file is one of the role's own
+/// (its name starts with `<role>.`), else `<file name>.spec.json` beside it, so a file
+/// named freely shares its stamp with nothing else.
+pub fn claim_file(
+    path: &Path,
+    role: &str,
+    spec: &RunSpec,
+    fresh: bool,
+) -> Result<(), DataDirError> {
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    let name = path
+        .file_name()
+        .and_then(|f| f.to_str())
+        .ok_or_else(|| DataDirError::Io {
+            path: path.to_owned(),
+            source: std::io::Error::new(std::io::ErrorKind::InvalidInput, "not a file name"),
+        })?;
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    let stamp_file = if name.starts_with(&format!("{role}.")) {
+        stamp_path(dir, role)
+    } else {
+        dir.join(format!("{name}.spec.json"))
+    };
+    let companion = |p: &PathBuf| {
+        let rest = p
+            .file_name()
+            .and_then(|f| f.to_str())
+            .map(|f| &f[name.len()..]);
+        rest.is_some_and(|r| r.is_empty() || r.starts_with(['-', '.'])) && *p != stamp_file
+    };
+    let files: Vec<PathBuf> = files_with_prefix(dir, name)?
+        .into_iter()
+        .filter(companion)
+        .collect();
+    settle(dir, role, files, &stamp_file, spec, fresh)
+}
+
+/// Accepts, refuses or (`fresh`) clears `files`, whose run is stamped in `stamp_file`.
+fn settle(
+    dir: &Path,
+    role: &str,
+    files: Vec<PathBuf>,
+    stamp_file: &Path,
+    spec: &RunSpec,
+    fresh: bool,
+) -> Result<(), DataDirError> {
     if fresh {
         for f in &files {
             std::fs::remove_file(f).map_err(io(f))?;
         }
     }
-    let stamp_file = stamp_path(dir, role);
     let ours = stamp(spec);
     if !fresh && !files.is_empty() {
-        let theirs = match std::fs::read(&stamp_file) {
+        let theirs = match std::fs::read(stamp_file) {
             Ok(bytes) => serde_json::from_slice::<Value>(&bytes).ok(),
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
-            Err(e) => return Err(io(&stamp_file)(e)),
+            Err(e) => return Err(io(stamp_file)(e)),
         };
         match theirs {
             Some(t) if t == ours => return Ok(()),
@@ -240,5 +297,38 @@ mod tests {
         std::fs::write(other.path().join("agent-10.ckpt"), b"x").unwrap();
         claim(other.path(), "agent-1", &spec(3, 1), false).unwrap();
         assert_eq!(role_files(other.path(), "agent-1").unwrap().len(), 1);
+    }
+
+    #[test]
+    fn a_claimed_file_keeps_to_its_companions_and_its_own_stamp() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        // The role's own file: the role's stamp; its other files are not looked at.
+        std::fs::write(d.join("dashboard.token"), b"t").unwrap();
+        let db = d.join("dashboard.sqlite");
+        claim_file(&db, "dashboard", &spec(3, 1), false).unwrap();
+        assert!(stamp_path(d, "dashboard").is_file());
+        std::fs::write(&db, b"x").unwrap();
+        std::fs::write(d.join("dashboard.sqlite-wal"), b"x").unwrap();
+        claim_file(&db, "dashboard", &spec(3, 1), false).unwrap();
+        let err = claim_file(&db, "dashboard", &spec(4, 1), false).unwrap_err();
+        assert!(err.to_string().contains("--fresh"), "{err}");
+        claim_file(&db, "dashboard", &spec(4, 1), true).unwrap();
+        assert!(!db.exists() && !d.join("dashboard.sqlite-wal").exists());
+        assert!(d.join("dashboard.token").exists(), "not a history file");
+        // A freely named file: its own stamp beside it, so another file's run is not its.
+        let free = d.join("hist");
+        std::fs::write(&free, b"x").unwrap();
+        std::fs::write(d.join("history.csv"), b"not a companion").unwrap();
+        let err = claim_file(&free, "dashboard", &spec(3, 1), false).unwrap_err();
+        assert!(err.to_string().contains("no run stamp"), "{err}");
+        claim_file(&free, "dashboard", &spec(3, 1), true).unwrap();
+        assert!(d.join("hist.spec.json").is_file());
+        assert!(d.join("history.csv").exists());
+        std::fs::write(&free, b"x").unwrap();
+        claim_file(&free, "dashboard", &spec(3, 1), false).unwrap();
+        assert!(claim_file(&free, "dashboard", &spec(3, 2), false).is_err());
+        // The role's stamp still says N = 4: the two claims did not touch each other.
+        claim_file(&db, "dashboard", &spec(4, 1), false).unwrap();
     }
 }

@@ -63,9 +63,16 @@ impl Server {
         let listener = tokio::net::TcpListener::bind(addr)
             .await
             .map_err(|source| RuntimeError::Http { addr, source })?;
-        let addr = listener
-            .local_addr()
-            .map_err(|source| RuntimeError::Http { addr, source })?;
+        Self::serve(listener, app)
+    }
+
+    /// Serves `app` on a listener bound earlier (a daemon that binds first, so a port in
+    /// use is reported before anything else happens, and builds its app later).
+    pub fn serve(listener: tokio::net::TcpListener, app: Router) -> Result<Self, RuntimeError> {
+        let addr = listener.local_addr().map_err(|source| RuntimeError::Http {
+            addr: SocketAddr::from(([0, 0, 0, 0], 0)),
+            source,
+        })?;
         let (stop, stopped) = oneshot::channel::<()>();
         let task = tokio::spawn(async move {
             let serve = axum::serve(listener, app).with_graceful_shutdown(async {
