@@ -21,7 +21,8 @@ use clap::Args;
 use protocol::NetOptions;
 use protocol::zenoh::{self, Wait};
 
-use crate::roles::{self, Layout};
+use crate::args::SpecArgs;
+use crate::up::{EmbeddedRun, Layout, Sessions, run_embedded};
 
 /// Arguments of `netmarl bench-net`.
 #[derive(Debug, Args)]
@@ -37,7 +38,7 @@ pub struct BenchNetArgs {
         value_delimiter = ',',
         default_value = "per-role,shared"
     )]
-    sessions: Vec<roles::Sessions>,
+    sessions: Vec<Sessions>,
     /// Largest N of the per-role embedded runs: N(N-1)/2 TCP sessions in one process; at
     /// N = 100 (4,950 of them) agents did not even fetch the spec within 60 s here.
     #[arg(long, default_value_t = 50)]
@@ -121,31 +122,19 @@ impl RssSampler {
 }
 
 fn spec_for(n: usize) -> Result<protocol::RunSpec> {
-    use clap::Parser;
-    #[derive(Parser)]
-    struct P {
-        #[command(flatten)]
-        s: roles::SpecArgs,
-    }
-    let p = P::try_parse_from([
-        "x",
+    SpecArgs::from_flags([
         "--run",
         "bench",
         "--n",
         &n.to_string(),
         "--start-timeout-ms",
         "120000",
-    ])?;
-    p.s.spec()
+    ])?
+    .spec()
 }
 
-fn row(
-    mode: &str,
-    n: usize,
-    plant: &env_sim::PlantView,
-    agents: &[agent_daemon::AgentView],
-) -> Row {
-    let mean = |f: &dyn Fn(&agent_daemon::AgentView) -> f64| {
+fn row(mode: &str, n: usize, plant: &env_sim::PlantView, agents: &[protocol::AgentView]) -> Row {
+    let mean = |f: &dyn Fn(&protocol::AgentView) -> f64| {
         agents.iter().map(f).sum::<f64>() / agents.len().max(1) as f64
     };
     Row {
@@ -296,7 +285,7 @@ fn processes_run(n: usize, rounds: u64, l: &Layout, dir: &std::path::Path) -> Re
             .with_context(|| format!("{name} printed nothing"))
     };
     let plant: env_sim::PlantView = serde_json::from_str(&last("plant.out")?)?;
-    let views: Vec<agent_daemon::AgentView> = (0..n)
+    let views: Vec<protocol::AgentView> = (0..n)
         .map(|i| Ok(serde_json::from_str(&last(&format!("agent{i}.out"))?)?))
         .collect::<Result<_>>()?;
     let mut r = row("multi-process", n, &plant, &views);
@@ -310,27 +299,28 @@ fn embedded_row(
     rt: &tokio::runtime::Runtime,
     mode: &str,
     spec: protocol::RunSpec,
-    sessions: roles::Sessions,
-    l: &Layout,
+    sessions: Sessions,
+    layout: Layout,
     dir: &std::path::Path,
     rounds: u64,
 ) -> Result<Row> {
     let n = spec.config.n;
     let before = proc_mem_mb("self", "VmRSS:");
     let sampler = RssSampler::start();
-    let (plant, agents) = rt.block_on(roles::run_embedded(
+    let run = EmbeddedRun {
         spec,
         sessions,
-        l,
-        dir,
-        Some(rounds),
-        false,
-        None,
-        std::future::pending(),
-    ));
+        layout,
+        data_dir: dir.to_owned(),
+        fresh: false,
+        rounds: Some(rounds),
+        http: false,
+        dashboard: None,
+    };
+    let outcome = rt.block_on(run_embedded(run, std::future::pending()));
     let peak = sampler.peak();
-    let plant = plant?;
-    let agents: Vec<_> = agents.into_iter().collect::<Result<_>>()?;
+    let plant = outcome.plant?;
+    let agents: Vec<_> = outcome.agents.into_iter().collect::<Result<_>>()?;
     let mut r = row(mode, n, &plant, &agents);
     r.rss_mb = (peak - before).max(0.0) / n as f64;
     r.rss_upper_mb = peak / n as f64;
@@ -339,19 +329,32 @@ fn embedded_row(
 
 /// Runs the benchmark and prints the table.
 pub fn run(args: BenchNetArgs) -> Result<ExitCode> {
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()?;
+    let rt = crate::roles::runtime()?;
     let (p50, p99) = rt.block_on(zenoh_floor(args.base_port, args.pings))?;
     println!(
         "zenoh pub/sub round trip over tcp loopback (128 B, {} pings): p50 {p50:.3} ms, p99 {p99:.3} ms; one-hop floor = p50/2 = {:.3} ms",
         args.pings,
         p50 / 2.0
     );
+    let mut rows = embedded_rows(&rt, &args)?;
+    rows.extend(secure_rows(&rt, &args)?);
+    for &n in args.processes_n.iter().filter(|&&n| n > 0) {
+        let l = Layout::loopback(n, args.base_port + 500, args.base_port + 3000)?;
+        let dir = scratch_dir(&format!("p{n}"))?;
+        rows.push(processes_run(n, args.rounds, &l, &dir)?);
+        let _ = std::fs::remove_dir_all(&dir);
+        eprintln!("multi-process N = {n}: done");
+    }
+    print_tables(&rows, p50 / 2.0);
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The plain embedded runs: every N of `--n` in every session layout of `--sessions`.
+fn embedded_rows(rt: &tokio::runtime::Runtime, args: &BenchNetArgs) -> Result<Vec<Row>> {
     let mut rows = Vec::new();
     for &n in &args.n {
         for &sessions in &args.sessions {
-            if sessions == roles::Sessions::PerRole && n > args.per_role_max_n {
+            if sessions == Sessions::PerRole && n > args.per_role_max_n {
                 eprintln!(
                     "embedded, session per role, N = {n}: skipped (--per-role-max-n {})",
                     args.per_role_max_n
@@ -359,18 +362,18 @@ pub fn run(args: BenchNetArgs) -> Result<ExitCode> {
                 continue;
             }
             let spec = spec_for(n)?;
-            let l = roles::layout(n, args.base_port + 10, args.base_port + 2000)?;
+            let l = Layout::loopback(n, args.base_port + 10, args.base_port + 2000)?;
             let dir = scratch_dir(&format!("e{n}"))?;
             let mode = match sessions {
-                roles::Sessions::PerRole => "embedded, session per role",
-                roles::Sessions::Shared => "embedded, one shared session",
+                Sessions::PerRole => "embedded, session per role",
+                Sessions::Shared => "embedded, one shared session",
             };
             rows.push(embedded_row(
-                &rt,
+                rt,
                 mode,
                 spec,
                 sessions,
-                &l,
+                l,
                 &dir,
                 args.rounds,
             )?);
@@ -378,6 +381,12 @@ pub fn run(args: BenchNetArgs) -> Result<ExitCode> {
             eprintln!("{mode}, N = {n}: done");
         }
     }
+    Ok(rows)
+}
+
+/// The embedded secure runs of `--secure-n`: a fresh key set and fresh UDP ports each.
+fn secure_rows(rt: &tokio::runtime::Runtime, args: &BenchNetArgs) -> Result<Vec<Row>> {
+    let mut rows = Vec::new();
     for (idx, &n) in args.secure_n.iter().filter(|&&n| n > 0).enumerate() {
         let spec = spec_for(n)?;
         let dir = scratch_dir(&format!("s{n}"))?;
@@ -395,33 +404,30 @@ pub fn run(args: BenchNetArgs) -> Result<ExitCode> {
         let base = u16::try_from(usize::from(args.base_port) + 4000 + 150 * idx)
             .ok()
             .context("--base-port too high for the secure runs")?;
-        let l = roles::layout(n, base, args.base_port + 2000)?.secure(keys);
+        let l = Layout::loopback(n, base, args.base_port + 2000)?.secure(keys);
         let mode = "embedded, per role, secure (QUIC + mTLS + ACL)";
         rows.push(embedded_row(
-            &rt,
+            rt,
             mode,
             spec,
-            roles::Sessions::PerRole,
-            &l,
+            Sessions::PerRole,
+            l,
             &dir,
             args.rounds,
         )?);
         let _ = std::fs::remove_dir_all(&dir);
         eprintln!("{mode}, N = {n}: done");
     }
-    for &n in args.processes_n.iter().filter(|&&n| n > 0) {
-        let l = roles::layout(n, args.base_port + 500, args.base_port + 3000)?;
-        let dir = scratch_dir(&format!("p{n}"))?;
-        rows.push(processes_run(n, args.rounds, &l, &dir)?);
-        let _ = std::fs::remove_dir_all(&dir);
-        eprintln!("multi-process N = {n}: done");
-    }
-    let floor = p50 / 2.0;
+    Ok(rows)
+}
+
+/// The timing table and the memory/bytes table; `floor` is the one-hop floor, ms.
+fn print_tables(rows: &[Row], floor: f64) {
     println!(
         "\n| mode | N | rounds | rounds/s | round T (ms) | plant wait W (ms) | agent round P (ms) | gossip phase G (ms) | plant hops W−P (ms) | T / (3 × floor) |"
     );
     println!("|---|---|---|---|---|---|---|---|---|---|");
-    for r in &rows {
+    for r in rows {
         let t = 1e3 / r.rps;
         println!(
             "| {} | {} | {} | {:.0} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.1} |",
@@ -439,7 +445,7 @@ pub fn run(args: BenchNetArgs) -> Result<ExitCode> {
     }
     println!("\n| mode | N | RSS per agent (MB) | bound (MB) | gossip bytes per agent per round |");
     println!("|---|---|---|---|---|");
-    for r in &rows {
+    for r in rows {
         let bound = if r.mode.starts_with("embedded") {
             "peak / N"
         } else {
@@ -450,5 +456,4 @@ pub fn run(args: BenchNetArgs) -> Result<ExitCode> {
             r.mode, r.n, r.rss_mb, r.rss_upper_mb, r.gossip_bytes
         );
     }
-    Ok(ExitCode::SUCCESS)
 }

@@ -282,6 +282,55 @@ fn time_replicate(seed: u64, steps: u64) -> Result<Timing> {
     })
 }
 
+/// The configuration of the traced run (one N, one critic, a bounded number of rounds).
+fn trace_config(args: &BenchCoreArgs) -> Result<RunConfig> {
+    let (&[n], &[critic]) = (args.n.as_slice(), args.critic.as_slice()) else {
+        bail!("--export-trace needs exactly one --n and one --critic");
+    };
+    if args.steps == 0 || args.steps > MAX_TRACE_ROUNDS {
+        bail!(
+            "a trace holds 1..={MAX_TRACE_ROUNDS} rounds (got --steps {})",
+            args.steps
+        );
+    }
+    Ok(RunConfig {
+        seed: args.seed,
+        n,
+        critic,
+        actor: args.actor,
+        weights: args.weights,
+        ..RunConfig::default()
+    })
+}
+
+/// What round `round` of the trace records besides its draws: the graph, the round's
+/// statistics and every agent's parameters after it.
+fn round_record(
+    sim: &NetworkedSim,
+    model: &Model,
+    round: u64,
+    stats: &marl_core::RoundStats,
+) -> serde_json::Value {
+    let agents = sim.agents();
+    let mix_disagreement: Vec<Option<f64>> = sim
+        .last_mix()
+        .iter()
+        .map(|m| m.as_ref().map(|m| m.disagreement))
+        .collect();
+    json!({
+        "round": round,
+        "edges": model.topology.graph(round).edges(),
+        "s": stats.s,
+        "mean_reward": stats.mean_reward,
+        "disagreement": stats.disagreement,
+        "disagreement_max": stats.disagreement_max,
+        "mix_disagreement": mix_disagreement,
+        "theta": agents.iter().map(|a| a.theta().to_vec()).collect::<Vec<_>>(),
+        "w": agents.iter().map(|a| a.w().iter().copied().collect::<Vec<f64>>()).collect::<Vec<_>>(),
+        "mu": agents.iter().map(|a| a.mu()).collect::<Vec<_>>(),
+    })
+}
+
 /// Writes the trace of one run: the model, the initial state, and per round the random
 /// draws it consumed and its results (see `bench/numpy_sim.py` for the consumer).
 ///
@@ -292,23 +341,8 @@ fn time_replicate(seed: u64, steps: u64) -> Result<Timing> {
 /// draw at bootstrap). A misaligned draw would make the replay disagree, so the verifier
 /// checks this order too.
 fn export_trace(args: &BenchCoreArgs, path: &PathBuf) -> Result<ExitCode> {
-    let (&[n], &[critic]) = (args.n.as_slice(), args.critic.as_slice()) else {
-        bail!("--export-trace needs exactly one --n and one --critic");
-    };
-    if args.steps == 0 || args.steps > MAX_TRACE_ROUNDS {
-        bail!(
-            "a trace holds 1..={MAX_TRACE_ROUNDS} rounds (got --steps {})",
-            args.steps
-        );
-    }
-    let cfg = RunConfig {
-        seed: args.seed,
-        n,
-        critic,
-        actor: args.actor,
-        weights: args.weights,
-        ..RunConfig::default()
-    };
+    let cfg = trace_config(args)?;
+    let (n, critic) = (cfg.n, cfg.critic);
     let model = Model::new(cfg.clone()).context("invalid run configuration")?;
     let mut sim = NetworkedSim::new(model.clone());
     let normal = |rng: &mut StreamRng| policy::sample(0.0, 1.0, rng);
@@ -329,27 +363,11 @@ fn export_trace(args: &BenchCoreArgs, path: &PathBuf) -> Result<ExitCode> {
         let u: Vec<f64> = (0..n).map(|_| plant.random::<f64>()).collect();
         let xi = normal(&mut plant);
         let z: Vec<f64> = exploration.iter_mut().map(normal).collect();
-        let agents = sim.agents();
-        let mix_disagreement: Vec<Option<f64>> = sim
-            .last_mix()
-            .iter()
-            .map(|m| m.as_ref().map(|m| m.disagreement))
-            .collect();
-        rounds.push(json!({
-            "round": round,
-            "u": u,
-            "xi": xi,
-            "z": z,
-            "edges": model.topology.graph(round).edges(),
-            "s": stats.s,
-            "mean_reward": stats.mean_reward,
-            "disagreement": stats.disagreement,
-            "disagreement_max": stats.disagreement_max,
-            "mix_disagreement": mix_disagreement,
-            "theta": agents.iter().map(|a| a.theta().to_vec()).collect::<Vec<_>>(),
-            "w": agents.iter().map(|a| a.w().iter().copied().collect::<Vec<f64>>()).collect::<Vec<_>>(),
-            "mu": agents.iter().map(|a| a.mu()).collect::<Vec<_>>(),
-        }));
+        let mut record = round_record(&sim, &model, round, &stats);
+        record["u"] = json!(u);
+        record["xi"] = json!(xi);
+        record["z"] = json!(z);
+        rounds.push(record);
     }
     let trace = json!({
         "format": "netmarl-core-trace/1",

@@ -1,15 +1,16 @@
 //! `netmarl`: the one binary of the project. Each subcommand is one role; this file only
-//! parses arguments, initialises tracing and hands over to the role's module.
+//! parses arguments, initialises tracing and hands over to the role's module of the
+//! `netmarl` library.
 
+// Every function within clippy.toml's 80 lines (tests aside): long ones hide logic.
+#![warn(clippy::too_many_lines)]
+
+use std::io::IsTerminal;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
-
-mod bench;
-mod bench_core;
-mod keys;
-mod replicate;
-mod roles;
+use netmarl::roles::{agent, dashboard, healthcheck, plant, sim};
+use netmarl::{bench, bench_core, keys, replicate, up};
 
 /// Fully decentralized networked actor-critic (Zhang, Yang & Başar, CDC 2018).
 #[derive(Debug, Parser)]
@@ -22,20 +23,20 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Run the plant and N agents on loopback: the main job (embedded, or --processes).
-    Up(roles::UpArgs),
+    Up(up::UpArgs),
     /// Run the plant service (one per run).
-    Plant(roles::PlantArgs),
+    Plant(plant::PlantArgs),
     /// Run one agent daemon.
-    Agent(roles::AgentArgs),
+    Agent(agent::AgentArgs),
     /// Run the dashboard: REST API, Prometheus metrics, history and the live page.
-    Dashboard(roles::DashboardArgs),
+    Dashboard(dashboard::DashboardArgs),
     /// Simulate a run spec fault-free (the reference of the chaos suite); prints JSON.
-    Sim(roles::SimArgs),
+    Sim(sim::SimArgs),
     /// Generate a run's credentials: a CA, a certificate, key and password per role, and
     /// each role's zenoh config (mutual TLS, user/password, default-deny ACL).
     Keys(keys::KeysArgs),
     /// Exit 0 when an HTTP endpoint answers 200 (container healthchecks: no curl needed).
-    Healthcheck(roles::HealthcheckArgs),
+    Healthcheck(healthcheck::HealthcheckArgs),
     /// Benchmark the networked runtime: rounds/s and per-phase latency vs the zenoh floor.
     BenchNet(bench::BenchNetArgs),
     /// Benchmark marl-core: simulator steps/s and the replicate workload (bench/core.py sets them beside numpy).
@@ -51,25 +52,28 @@ fn main() -> ExitCode {
                 .unwrap_or_else(|_| protocol::secure::DEFAULT_LOG_FILTER.into()),
         )
         .with_writer(std::io::stderr)
+        // Colour codes only for a terminal: redirected logs stay plain text.
+        .with_ansi(std::io::stderr().is_terminal())
         .init();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Replicate(args) => replicate::run(args),
-        Command::Up(args) => roles::up(args),
+        Command::Up(args) => up::up(args),
         Command::BenchNet(args) => bench::run(args),
         Command::BenchCore(args) => bench_core::run(args),
-        Command::Plant(args) => roles::plant(args),
-        Command::Agent(args) => roles::agent(args),
-        Command::Dashboard(args) => roles::dashboard(args),
-        Command::Healthcheck(args) => roles::healthcheck(args),
-        Command::Sim(args) => roles::sim(args),
+        Command::Plant(args) => plant::plant(args),
+        Command::Agent(args) => agent::agent(args),
+        Command::Dashboard(args) => dashboard::dashboard(args),
+        Command::Healthcheck(args) => healthcheck::healthcheck(args),
+        Command::Sim(args) => sim::sim(args),
         Command::Keys(args) => keys::run(args),
     };
     match result {
-        Ok(code) => code,
+        // The whole chain on one line, once.
         Err(err) => {
             eprintln!("error: {err:#}");
             ExitCode::FAILURE
         }
+        Ok(code) => code,
     }
 }

@@ -309,6 +309,41 @@ fn a_fault_free_networked_run_is_bit_identical_to_the_simulator() {
     }
 }
 
+/// Metropolis weights depend on both ends' degrees, so every agent must agree on the
+/// round's random graph and on every neighbour's degree: across processes the run still
+/// equals the simulator bit for bit (the uniform rule above checks less).
+#[test]
+fn a_metropolis_weighted_networked_run_is_bit_identical_to_the_simulator() {
+    let rounds = 1000;
+    let spec = ClusterSpec {
+        n: 6,
+        weights: WeightRule::Metropolis,
+        rounds: Some(rounds),
+        lease_ms: 5000,
+        ..ClusterSpec::default()
+    };
+    let mut c = spec.start();
+    let done = c.plant.finish(Duration::from_secs(600));
+    assert_eq!(done["finished"], true, "{done}");
+    assert_eq!(
+        done["missing_actions"], 0,
+        "a fault-free run misses no action"
+    );
+    assert_equals_simulator(&c, &spec.config(), rounds);
+    // The rule really is Metropolis: some agent's weights differ from uniform 1/(d+1).
+    let uneven = (0..spec.n).any(|i| {
+        let st = c.agent_state(i).unwrap();
+        let w = st["weights"].as_array().unwrap();
+        let uniform = 1.0 / w.len() as f64;
+        w.iter()
+            .any(|p| (p[1].as_f64().unwrap() - uniform).abs() > 1e-12)
+    });
+    assert!(uneven, "every agent's last weights were uniform");
+    eprintln!(
+        "metropolis: 6 agents x {rounds} rounds in separate processes equal the simulator bit for bit"
+    );
+}
+
 /// Publishes every kind of bad gossip at every agent until `stop`, from a peer that is
 /// not part of the run. Returns how many bad messages it sent.
 fn bad_peer(

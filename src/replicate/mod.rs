@@ -6,7 +6,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
@@ -129,22 +129,57 @@ pub fn run(args: ReplicateArgs) -> Result<ExitCode> {
     let spec = args.spec()?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
-    let cancelled = Arc::new(AtomicBool::new(false));
-    {
-        let c = cancelled.clone();
-        ctrlc::set_handler(move || {
-            if c.swap(true, Ordering::SeqCst) {
-                std::process::exit(130);
-            }
-            eprintln!("\ninterrupt: stopping after the current chunk of every run (Ctrl-C again to abort now)");
-        })
-        .context("cannot install the Ctrl-C handler")?;
-    }
+    let cancelled = cancel_on_ctrl_c()?;
     let jobs = experiment::jobs(&spec);
-    let learn_jobs = jobs
-        .iter()
+    print_header(&spec, &jobs, &args.out);
+    let pool = {
+        let mut b = rayon::ThreadPoolBuilder::new();
+        if let Some(t) = args.threads {
+            b = b.num_threads(t);
+        }
+        b.build().context("cannot start worker threads")?
+    };
+    let started = Instant::now();
+    let results = pool.install(|| Progress::new(&spec, &jobs, started).run_all(&jobs, &cancelled));
+    let wall = started.elapsed();
+    if cancelled.load(Ordering::SeqCst) || results.iter().any(Option::is_none) {
+        let done = results.iter().filter(|r| r.is_some()).count();
+        eprintln!(
+            "interrupted after {:.1} s: {done} of {} jobs finished; nothing written",
+            wall.as_secs_f64(),
+            jobs.len()
+        );
+        return Ok(ExitCode::from(130));
+    }
+    write_results(&args.out, &spec, results, wall.as_secs_f64())?;
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The first Ctrl-C asks every run to stop after its current chunk; a second one exits.
+fn cancel_on_ctrl_c() -> Result<Arc<AtomicBool>> {
+    let cancelled = Arc::new(AtomicBool::new(false));
+    let c = cancelled.clone();
+    ctrlc::set_handler(move || {
+        if c.swap(true, Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+        eprintln!(
+            "\ninterrupt: stopping after the current chunk of every run (Ctrl-C again to abort now)"
+        );
+    })
+    .context("cannot install the Ctrl-C handler")?;
+    Ok(cancelled)
+}
+
+fn learn_jobs(jobs: &[Job]) -> u64 {
+    jobs.iter()
         .filter(|j| matches!(j, Job::Learn { .. }))
-        .count() as u64;
+        .count() as u64
+}
+
+/// The two header lines (the second one is printed once the interrupt handler is
+/// installed and work starts: tests wait for it).
+fn print_header(spec: &ExperimentSpec, jobs: &[Job], out: &Path) {
     let critics: Vec<String> = spec.critics.iter().map(|c| c.to_string()).collect();
     println!(
         "netmarl replicate: seed {} (seeds {}..{}), N = {}, {} steps, critics {}, reward {}, weights {}, topology {}, t0 = {}",
@@ -161,101 +196,125 @@ pub fn run(args: ReplicateArgs) -> Result<ExitCode> {
     );
     println!(
         "{} learning runs + {} baseline searches -> {}",
-        learn_jobs,
+        learn_jobs(jobs),
         spec.seeds,
-        args.out.display()
+        out.display()
     );
+}
 
-    let pool = {
-        let mut b = rayon::ThreadPoolBuilder::new();
-        if let Some(t) = args.threads {
-            b = b.num_threads(t);
-        }
-        b.build().context("cannot start worker threads")?
-    };
-    // A baseline search costs about as much as a few thousand simulator steps: count it as `steps`.
-    let total = (learn_jobs + spec.seeds) * spec.steps;
-    let bar = ProgressBar::new(total);
-    bar.set_style(
-        ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {percent:>3}% eta {eta} {msg}")
+/// The progress bar, or one log line per finished job when there is no terminal.
+struct Progress<'a> {
+    spec: &'a ExperimentSpec,
+    bar: ProgressBar,
+    started: Instant,
+    finished: AtomicUsize,
+    job_count: usize,
+    /// No terminal (the bar is hidden): one line per finished job instead.
+    log_lines: bool,
+}
+
+impl<'a> Progress<'a> {
+    fn new(spec: &'a ExperimentSpec, jobs: &[Job], started: Instant) -> Self {
+        // A baseline search costs about as much as a few thousand simulator steps: count
+        // it as `steps`.
+        let total = (learn_jobs(jobs) + spec.seeds) * spec.steps;
+        let bar = ProgressBar::new(total);
+        bar.set_style(
+            ProgressStyle::with_template(
+                "{elapsed_precise} [{bar:40}] {percent:>3}% eta {eta} {msg}",
+            )
             .expect("static template")
             .progress_chars("=> "),
-    );
-    let started = Instant::now();
-    // Without a terminal the bar is hidden: log one line per finished job instead.
-    let log_lines = bar.is_hidden();
-    let finished = std::sync::atomic::AtomicUsize::new(0);
-    let job_count = jobs.len();
-    let log_done = |what: String| {
-        let k = finished.fetch_add(1, Ordering::SeqCst) + 1;
-        if log_lines {
-            eprintln!(
-                "[{k}/{job_count} jobs, {:.0} s] {what}",
-                started.elapsed().as_secs_f64()
-            );
+        );
+        Self {
+            spec,
+            log_lines: bar.is_hidden(),
+            bar,
+            started,
+            finished: AtomicUsize::new(0),
+            job_count: jobs.len(),
         }
-    };
-    let is_cancelled = || cancelled.load(Ordering::SeqCst);
-    let results: Vec<Option<Done>> = pool.install(|| {
-        jobs.par_iter()
+    }
+
+    /// Every job on the pool; `None` for a job cut short by `cancelled`.
+    fn run_all(&self, jobs: &[Job], cancelled: &AtomicBool) -> Vec<Option<Done>> {
+        let results = jobs
+            .par_iter()
             .map(|job| {
-                if is_cancelled() {
+                if cancelled.load(Ordering::SeqCst) {
                     return None;
                 }
-                match *job {
-                    Job::Baseline { seed } => {
-                        let rec = experiment::run_baseline(&spec, seed);
-                        bar.inc(spec.steps);
-                        log_done(format!(
-                            "baseline seed {seed}: J(0) = {:.4}, J* = {:.4}",
-                            rec.j_zero, rec.j_star
-                        ));
-                        Some(Done::Baseline(rec))
-                    }
-                    Job::Learn {
-                        critic,
-                        algorithm,
-                        seed,
-                    } => {
-                        let mut tick = |k| bar.inc(k);
-                        let rec = experiment::run_learning(
-                            &spec,
-                            critic,
-                            algorithm,
-                            seed,
-                            &is_cancelled,
-                            &mut tick,
-                        )?;
-                        let what = match rec.diverged_at {
-                            Some(t) => format!(
-                                "{critic}/{} seed {seed}: diverged at step {t}",
-                                algorithm.name()
-                            ),
-                            None => format!(
-                                "{critic}/{} seed {seed}: J = {:.4}",
-                                algorithm.name(),
-                                rec.j_final
-                            ),
-                        };
-                        bar.set_message(what.clone());
-                        log_done(what);
-                        Some(Done::Run(Box::new(rec)))
-                    }
-                }
+                self.run_one(*job, cancelled)
             })
-            .collect()
-    });
-    bar.finish_and_clear();
-    let wall = started.elapsed();
-    if is_cancelled() || results.iter().any(Option::is_none) {
-        let done = results.iter().filter(|r| r.is_some()).count();
-        eprintln!(
-            "interrupted after {:.1} s: {done} of {} jobs finished; nothing written",
-            wall.as_secs_f64(),
-            jobs.len()
-        );
-        return Ok(ExitCode::from(130));
+            .collect();
+        self.bar.finish_and_clear();
+        results
     }
+
+    fn run_one(&self, job: Job, cancelled: &AtomicBool) -> Option<Done> {
+        let spec = self.spec;
+        match job {
+            Job::Baseline { seed } => {
+                let rec = experiment::run_baseline(spec, seed);
+                self.bar.inc(spec.steps);
+                self.done(format!(
+                    "baseline seed {seed}: J(0) = {:.4}, J* = {:.4}",
+                    rec.j_zero, rec.j_star
+                ));
+                Some(Done::Baseline(rec))
+            }
+            Job::Learn {
+                critic,
+                algorithm,
+                seed,
+            } => {
+                let is_cancelled = || cancelled.load(Ordering::SeqCst);
+                let mut tick = |k| self.bar.inc(k);
+                let rec = experiment::run_learning(
+                    spec,
+                    critic,
+                    algorithm,
+                    seed,
+                    &is_cancelled,
+                    &mut tick,
+                )?;
+                let what = match rec.diverged_at {
+                    Some(t) => format!(
+                        "{critic}/{} seed {seed}: diverged at step {t}",
+                        algorithm.name()
+                    ),
+                    None => format!(
+                        "{critic}/{} seed {seed}: J = {:.4}",
+                        algorithm.name(),
+                        rec.j_final
+                    ),
+                };
+                self.bar.set_message(what.clone());
+                self.done(what);
+                Some(Done::Run(Box::new(rec)))
+            }
+        }
+    }
+
+    fn done(&self, what: String) {
+        let k = self.finished.fetch_add(1, Ordering::SeqCst) + 1;
+        if self.log_lines {
+            eprintln!(
+                "[{k}/{} jobs, {:.0} s] {what}",
+                self.job_count,
+                self.started.elapsed().as_secs_f64()
+            );
+        }
+    }
+}
+
+/// summary.json, runs.json, table.md and the figures; prints the table.
+fn write_results(
+    out: &Path,
+    spec: &ExperimentSpec,
+    results: Vec<Option<Done>>,
+    wall_s: f64,
+) -> Result<()> {
     let (mut baselines, mut runs) = (Vec::new(), Vec::new());
     for r in results.into_iter().flatten() {
         match r {
@@ -263,23 +322,22 @@ pub fn run(args: ReplicateArgs) -> Result<ExitCode> {
             Done::Run(r) => runs.push(*r),
         }
     }
-    let summary = experiment::summarize(&spec, &baselines, &runs);
-    let table = table(&summary, wall.as_secs_f64());
-    write_json(&args.out.join("summary.json"), &summary)?;
+    let summary = experiment::summarize(spec, &baselines, &runs);
+    let table = table(&summary, wall_s);
+    write_json(&out.join("summary.json"), &summary)?;
     write_json(
-        &args.out.join("runs.json"),
+        &out.join("runs.json"),
         &serde_json::json!({ "baselines": baselines, "runs": runs }),
     )?;
-    std::fs::write(args.out.join("table.md"), &table).context("cannot write table.md")?;
-    let figures = figures::write_figures(&args.out, &summary, &runs)?;
+    std::fs::write(out.join("table.md"), &table).context("cannot write table.md")?;
+    let figures = figures::write_figures(out, &summary, &runs)?;
     println!("{table}");
     println!(
-        "wall time {:.1} s; wrote summary.json, runs.json, table.md and {} figure files to {}",
-        wall.as_secs_f64(),
+        "wall time {wall_s:.1} s; wrote summary.json, runs.json, table.md and {} figure files to {}",
         figures.len(),
-        args.out.display()
+        out.display()
     );
-    Ok(ExitCode::SUCCESS)
+    Ok(())
 }
 
 /// Writes JSON through a temporary file and a rename, so a crash never leaves half a file.

@@ -210,3 +210,61 @@ pub fn http(
 pub fn get_json(addr: SocketAddr, path: &str) -> Option<Value> {
     serde_json::from_str(&http_get(addr, path)?).ok()
 }
+
+/// The lines of a role's log that a clean run must not print: tracing's `ERROR` and
+/// `WARN` levels (plain text, as written to a file) and `error:` lines of `main`.
+pub fn problems(log: &str) -> Vec<String> {
+    log.lines()
+        .filter(|l| {
+            l.starts_with("error:")
+                || l.split_whitespace()
+                    .take(3)
+                    .any(|w| w == "ERROR" || w == "WARN")
+        })
+        .map(str::to_owned)
+        .collect()
+}
+
+/// Sends `signal` (`TERM`, `INT`) to `pid`, or to process group `-pid` when `group`.
+pub fn signal(pid: u32, signal: &str, group: bool) {
+    let target = if group {
+        format!("-{pid}")
+    } else {
+        pid.to_string()
+    };
+    let status = Command::new("kill")
+        .args([&format!("-{signal}"), "--", &target])
+        .status()
+        .unwrap();
+    assert!(status.success(), "kill -{signal} {target}");
+}
+
+/// Waits up to `timeout` for `child` to exit; kills it and panics past the deadline.
+pub fn wait_exit(child: &mut Child, what: &str, timeout: Duration) -> std::process::ExitStatus {
+    let started = Instant::now();
+    loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            return s;
+        }
+        if started.elapsed() > timeout {
+            child.kill().ok();
+            child.wait().ok();
+            panic!("{what} did not exit within {timeout:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+impl Proc {
+    /// Sends `sig` to the process and waits (bounded) for its exit status.
+    pub fn stop_with(&mut self, sig: &str) -> std::process::ExitStatus {
+        let mut c = self.child.take().expect("running");
+        signal(c.id(), sig, false);
+        wait_exit(&mut c, &self.args[0], Duration::from_secs(30))
+    }
+
+    /// The process's log (stderr) so far.
+    pub fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+}

@@ -1,0 +1,243 @@
+//! What `netmarl up` checks before it starts anything, so a failure is one line the user
+//! can act on instead of one error per role: every port it will use is free, and every
+//! role's files in the data directory belong to this run (or `--fresh` discards them).
+
+use std::net::SocketAddr;
+use std::path::Path;
+
+use anyhow::{Result, bail};
+use protocol::RunSpec;
+use protocol::secure::Role;
+
+use super::layout::Layout;
+
+/// One port a run will listen on.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct PortUse {
+    /// Whose it is, e.g. `the plant's zenoh endpoint`.
+    pub whose: String,
+    /// What binds it.
+    pub port: Port,
+    /// The flag that moves it.
+    pub flag: &'static str,
+}
+
+/// How a port is bound.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Port {
+    /// A zenoh listen endpoint (`tcp/…` or `quic/…`).
+    Zenoh(String),
+    /// An HTTP server.
+    Http(SocketAddr),
+}
+
+impl Port {
+    /// What the line shows: the endpoint or the address.
+    fn shown(&self) -> String {
+        match self {
+            Port::Zenoh(e) => e.clone(),
+            Port::Http(a) => a.to_string(),
+        }
+    }
+
+    /// Whether another process holds it now.
+    fn taken(&self) -> bool {
+        match self {
+            Port::Zenoh(e) => runtime::session::check_free(e).is_err(),
+            Port::Http(a) => std::net::TcpListener::bind(a)
+                .is_err_and(|e| e.kind() == std::io::ErrorKind::AddrInUse),
+        }
+    }
+}
+
+/// Which roles run, and how (what decides which ports are bound).
+#[derive(Clone, Copy, Debug)]
+pub struct Plan {
+    /// Only the plant's endpoint listens (one shared session).
+    pub shared_session: bool,
+    /// The roles serve `/healthz`, `/state`, `/metrics`.
+    pub http: bool,
+    /// The dashboard's address, when it runs.
+    pub dashboard: Option<SocketAddr>,
+}
+
+/// Every port a run of `layout` binds under `plan`, in the order the line reports them.
+pub fn ports(layout: &Layout, plan: Plan) -> Vec<PortUse> {
+    let zenoh = |whose: String, e: &str| PortUse {
+        whose,
+        port: Port::Zenoh(e.to_owned()),
+        flag: "--base-port",
+    };
+    let http = |whose: String, a: SocketAddr| PortUse {
+        whose,
+        port: Port::Http(a),
+        flag: "--http-port",
+    };
+    let mut out = vec![zenoh(
+        "the plant's zenoh endpoint".into(),
+        &layout.plant_listen,
+    )];
+    if !plan.shared_session {
+        for (i, e) in layout.agent_listen.iter().enumerate() {
+            out.push(zenoh(format!("agent {i}'s zenoh endpoint"), e));
+        }
+    }
+    if plan.http {
+        out.push(http("the plant's HTTP status".into(), layout.plant_http));
+        for (i, a) in layout.agent_http.iter().enumerate() {
+            out.push(http(format!("agent {i}'s HTTP status"), *a));
+        }
+    }
+    if let Some(addr) = plan.dashboard {
+        out.push(PortUse {
+            whose: "the dashboard".into(),
+            port: Port::Http(addr),
+            flag: "--dashboard",
+        });
+    }
+    out
+}
+
+/// Fails with one line when any of `uses` is taken: the first taken port, whose it is,
+/// how many more are taken, and the flags that move them.
+pub fn check_ports(uses: &[PortUse]) -> Result<()> {
+    let taken: Vec<&PortUse> = uses.iter().filter(|u| u.port.taken()).collect();
+    let Some(first) = taken.first() else {
+        return Ok(());
+    };
+    bail!("{}", taken_line(first, &taken));
+}
+
+fn taken_line(first: &PortUse, taken: &[&PortUse]) -> String {
+    let mut flags: Vec<&str> = Vec::new();
+    for u in taken {
+        if !flags.contains(&u.flag) {
+            flags.push(u.flag);
+        }
+    }
+    let more = match taken.len() - 1 {
+        0 => String::new(),
+        1 => ", as is 1 more port of this run".into(),
+        k => format!(", as are {k} more ports of this run"),
+    };
+    let flags = match flags.as_slice() {
+        [one] => (*one).to_owned(),
+        [init @ .., last] => format!("{} and {last}", init.join(", ")),
+        [] => unreachable!("a taken port has a flag"),
+    };
+    format!(
+        "{} ({}) is already in use{more}: is another netmarl running? Stop it, or move this run with {flags}",
+        first.port.shown(),
+        first.whose
+    )
+}
+
+/// Claims the data directory for every role of the run (see `runtime::data_dir`): one
+/// line naming the directory and `--fresh` when a role's files are another run's; with
+/// `fresh`, every role's old files go first. The roles claim again when they start
+/// (claiming is idempotent), so this only moves the refusal before anything runs.
+pub fn claim_all(dir: &Path, spec: &RunSpec, roles: &[Role], fresh: bool) -> Result<()> {
+    if fresh {
+        // `up` kept a whole-spec stamp here before every role stamped its own files.
+        let legacy = dir.join("run-spec.json");
+        if legacy.exists() {
+            std::fs::remove_file(&legacy)
+                .map_err(|e| anyhow::anyhow!("cannot remove {}: {e}", legacy.display()))?;
+        }
+    }
+    for role in roles {
+        runtime::data_dir::claim(dir, &role.name(), spec, fresh)?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn plan(shared_session: bool, dashboard: Option<SocketAddr>) -> Plan {
+        Plan {
+            shared_session,
+            http: true,
+            dashboard,
+        }
+    }
+
+    #[test]
+    fn every_port_of_the_run_is_listed_with_its_flag() {
+        let l = Layout::loopback(3, 30000, 31000).unwrap();
+        let dash = SocketAddr::from(([127, 0, 0, 1], 32000));
+        let all = ports(&l, plan(false, Some(dash)));
+        assert_eq!(all.len(), 4 + 4 + 1);
+        assert_eq!(all.iter().filter(|u| u.flag == "--base-port").count(), 4);
+        assert_eq!(all.iter().filter(|u| u.flag == "--http-port").count(), 4);
+        assert_eq!(all.last().unwrap().port, Port::Http(dash));
+        // One shared session: only the plant's endpoint listens.
+        let shared = ports(&l, plan(true, None));
+        assert_eq!(shared.iter().filter(|u| u.flag == "--base-port").count(), 1);
+        assert!(shared.iter().all(|u| u.flag != "--dashboard"));
+    }
+
+    #[test]
+    fn a_taken_port_is_one_line_naming_it_its_owner_and_the_flags() {
+        let held = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        let http_held = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        let port = held.local_addr().unwrap().port();
+        let l = Layout::loopback(2, port, 1).unwrap();
+        let mut uses = ports(&l, plan(false, None));
+        uses.retain(|u| u.flag == "--base-port");
+        uses.push(PortUse {
+            whose: "the dashboard".into(),
+            port: Port::Http(http_held.local_addr().unwrap()),
+            flag: "--dashboard",
+        });
+        let err = check_ports(&uses).unwrap_err().to_string();
+        assert!(!err.contains('\n'), "{err}");
+        assert!(
+            err.starts_with(&format!(
+                "tcp/127.0.0.1:{port} (the plant's zenoh endpoint) is already in use"
+            )),
+            "{err}"
+        );
+        assert!(err.contains("as is 1 more port"), "{err}");
+        assert!(
+            err.ends_with("move this run with --base-port and --dashboard"),
+            "{err}"
+        );
+        drop((held, http_held));
+        let free = Layout::loopback(2, port, 1).unwrap();
+        let mut uses = ports(&free, plan(false, None));
+        uses.retain(|u| u.flag == "--base-port");
+        // Ports next to a just-released one may be held by other tests: only the plant's.
+        uses.truncate(1);
+        check_ports(&uses).unwrap();
+    }
+
+    #[test]
+    fn claims_refuse_another_runs_files_before_anything_starts() {
+        let dir = tempfile::tempdir().unwrap();
+        let spec = |seed: &str| {
+            crate::args::SpecArgs::from_flags(["--n", "2", "--seed", seed])
+                .unwrap()
+                .spec()
+                .unwrap()
+        };
+        let roles = Role::all(2);
+        claim_all(dir.path(), &spec("1"), &roles, false).unwrap();
+        std::fs::write(dir.path().join("agent-1.ckpt"), b"x").unwrap();
+        std::fs::write(dir.path().join("run-spec.json"), b"{}").unwrap();
+        claim_all(dir.path(), &spec("1"), &roles, false).unwrap();
+        let err = claim_all(dir.path(), &spec("2"), &roles, false)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains(&dir.path().display().to_string()) && err.contains("--fresh"),
+            "{err}"
+        );
+        assert!(err.contains("seed 1 -> 2"), "{err}");
+        claim_all(dir.path(), &spec("2"), &roles, true).unwrap();
+        assert!(!dir.path().join("agent-1.ckpt").exists());
+        assert!(!dir.path().join("run-spec.json").exists());
+        claim_all(dir.path(), &spec("2"), &roles, false).unwrap();
+    }
+}
