@@ -1,0 +1,1301 @@
+//! The agent's round logic as a sans-IO state machine: [`AgentCore`].
+//!
+//! Events in ([`Event`]: the plant's messages, this agent's reward, a neighbour's gossip,
+//! a liveliness change), commands out ([`Command`]: publish, checkpoint, declare
+//! readiness, refresh the view, stop, log), time a value passed in. No clock, socket,
+//! lock or `await`: the runtime (`lib.rs`) turns zenoh callbacks into events and carries
+//! out the commands, and tests drive the core on simulated time.
+//!
+//! Per round k (ARCHITECTURE.md, "Round protocol"): pair the plant's `Step k` with the
+//! private reward of round k (they arrive in either order); `observe`; send `wt` to each
+//! intended neighbour; wait until every expected neighbour (intended ∩ alive) delivered
+//! round k or the gossip deadline passed; `mix` with what arrived; `act`; publish the
+//! action for round k+1 and telemetry; checkpoint every `checkpoint_every` rounds since
+//! the last checkpoint. The calls on [`Agent`] are the simulator's, in its order
+//! (observe → mix → act), so a fault-free run equals it bit for bit.
+
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
+use std::sync::Arc;
+use std::time::Duration;
+
+use marl_core::critic::CriticPoint;
+use marl_core::nalgebra::DVector;
+use marl_core::{Agent, AgentError, AgentSnapshot, Observation, Received};
+use protocol::{
+    ActionMsg, AgentView, GossipMsg, PROTOCOL_VERSION, PlantMsg, Reject, RewardMsg, RunSpec,
+    TelemetryMsg,
+};
+use runtime::{Core, Input};
+use tracing::Level;
+
+/// Steps and rewards kept while waiting for their partner message.
+pub const PENDING_ROUNDS: usize = 8;
+/// Plant and reward events held while a gossip wait is in progress (they are handled in
+/// arrival order once it ends); beyond this the oldest is dropped and counted.
+pub const DEFERRED_EVENTS: usize = 64;
+/// Rounds ahead of the current one whose gossip is kept (a neighbour may run ahead).
+pub const GOSSIP_AHEAD: u64 = 2;
+
+/// Everything that can happen to an agent.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Event {
+    /// The plant's `Prompt` or `Step` (decoded and validated).
+    Plant(PlantMsg),
+    /// This agent's private reward of a round.
+    Reward(RewardMsg),
+    /// A neighbour's critic for a round (decoded and validated, except for its round:
+    /// the core judges that against its own).
+    Gossip(GossipMsg),
+    /// Agent `agent`'s liveliness token appeared (`up`) or went away.
+    Alive {
+        /// The agent.
+        agent: usize,
+        /// Whether it is alive now.
+        up: bool,
+    },
+}
+
+/// What the core asks its runtime to do, in order.
+#[derive(Debug, PartialEq)]
+pub enum Command {
+    /// Publish this agent's action.
+    Action(ActionMsg),
+    /// Publish this round's gossip payload (one encoding per round) to neighbour `to`.
+    Gossip {
+        /// The neighbour.
+        to: usize,
+        /// The encoded [`GossipMsg`].
+        payload: Vec<u8>,
+    },
+    /// Publish telemetry; its `round_seconds` is also this round's observation of the
+    /// round-duration histogram.
+    Telemetry(TelemetryMsg),
+    /// Save a checkpoint of the agent at `round` (the next round it acts in).
+    Checkpoint {
+        /// The round.
+        round: u64,
+        /// The agent's state (boxed: it holds the exploration stream's state).
+        snapshot: Box<AgentSnapshot>,
+    },
+    /// Declare this agent ready (the plant starts round 0 once every agent is).
+    DeclareReady,
+    /// Replace the published view (what `/state`, `/metrics` and the `state` queryable
+    /// show) with this one.
+    View(Box<AgentView>),
+    /// Stop: the agent cannot go on (a diverged critic).
+    Fail(AgentError),
+    /// Log a line at a level.
+    Log(Level, String),
+}
+
+/// What the agent resumed from, when it loaded a checkpoint.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Restored {
+    /// The checkpoint's round.
+    pub round: u64,
+    /// The newest checkpoint was torn and the previous one was loaded.
+    pub from_previous: bool,
+}
+
+/// The gossip phase of one round, as explicit state: which round, whom the agent waits
+/// for, until when. (Per-neighbour deadlines and late/missing counts go here.)
+#[derive(Clone, Debug, PartialEq)]
+struct GossipWait {
+    /// The round whose critics are awaited.
+    round: u64,
+    /// The intended neighbours of the round (ascending).
+    intended: Vec<usize>,
+    /// When the wait ends without the missing ones.
+    deadline: Duration,
+    /// When the round's observation was handled (the round's timing starts here).
+    started: Duration,
+}
+
+/// One agent's round logic (see the module doc).
+#[derive(Debug)]
+pub struct AgentCore {
+    /// The algorithm's state machine.
+    agent: Agent,
+    /// This agent's id.
+    me: usize,
+    /// Agents in the run.
+    n: usize,
+    /// The fixed point whose `Q` the view reports.
+    probe: CriticPoint,
+    /// How long a round waits for gossip.
+    gossip_deadline: Duration,
+    /// How long readiness waits for the other agents.
+    start_timeout: Duration,
+    /// Checkpoint every this many rounds (≥ 1).
+    checkpoint_every: u64,
+    /// When the core was built (the start timeout counts from here).
+    created: Duration,
+    /// Whether readiness was declared.
+    ready: bool,
+    /// Agents whose liveliness token is seen (this one included).
+    alive: BTreeSet<usize>,
+    /// Observations awaiting their reward, by round (at most [`PENDING_ROUNDS`]).
+    steps: BTreeMap<u64, Observation>,
+    /// Rewards awaiting their observation, by round (at most [`PENDING_ROUNDS`]).
+    rewards: BTreeMap<u64, f64>,
+    /// The newest accepted gossip per neighbour (at most one per agent of the run).
+    inbox: BTreeMap<usize, GossipMsg>,
+    /// The gossip phase in progress, if any.
+    wait: Option<GossipWait>,
+    /// Plant and reward events that arrived during the gossip phase (at most
+    /// [`DEFERRED_EVENTS`]).
+    deferred: VecDeque<Event>,
+    /// The round of the last action sent: gossip is accepted for
+    /// `[round_now, round_now + GOSSIP_AHEAD]`.
+    round_now: u64,
+    /// Round of the last checkpoint (written or restored).
+    last_ckpt_round: Option<u64>,
+    /// Set once a [`Command::Fail`] was emitted: the core ignores everything after.
+    failed: bool,
+    /// The view (the runtime adds its own decode rejections and queue drops).
+    view: AgentView,
+    /// Whether the view changed since it was last emitted (a call that emits any command
+    /// emits the view as well; this covers the changes that emit none: gossip counted,
+    /// liveliness, a deferred event dropped).
+    dirty: bool,
+}
+
+impl AgentCore {
+    /// The core of `agent` in the run `spec`, built at time `now`; `restored` when the
+    /// agent was loaded from a checkpoint.
+    pub fn new(agent: Agent, spec: &RunSpec, restored: Option<Restored>, now: Duration) -> Self {
+        let me = agent.id();
+        let n = agent.model().cfg.n;
+        let probe = agent.model().probe_point();
+        let view = AgentView {
+            id: me,
+            run: spec.run.clone(),
+            restored: restored.map(|r| (r.round, agent.steps())),
+            restored_from_previous: restored.is_some_and(|r| r.from_previous),
+            checkpoint_round: restored.map(|r| r.round),
+            ..AgentView::default()
+        };
+        let mut core = Self {
+            agent,
+            me,
+            n,
+            probe,
+            gossip_deadline: Duration::from_millis(spec.timing.gossip_deadline_ms),
+            start_timeout: Duration::from_millis(spec.timing.start_timeout_ms),
+            checkpoint_every: spec.checkpoint_every.max(1),
+            created: now,
+            ready: false,
+            alive: BTreeSet::new(),
+            steps: BTreeMap::new(),
+            rewards: BTreeMap::new(),
+            inbox: BTreeMap::new(),
+            wait: None,
+            deferred: VecDeque::new(),
+            round_now: 0,
+            last_ckpt_round: restored.map(|r| r.round),
+            failed: false,
+            view,
+            dirty: true,
+        };
+        core.refresh_learning_view();
+        core
+    }
+
+    /// The agent.
+    pub fn agent(&self) -> &Agent {
+        &self.agent
+    }
+
+    /// The core's view (without the runtime's decode rejections and queue drops).
+    pub fn view(&self) -> &AgentView {
+        &self.view
+    }
+
+    /// Whether readiness was declared.
+    pub fn is_ready(&self) -> bool {
+        self.ready
+    }
+
+    /// Whether a gossip phase is in progress.
+    pub fn is_waiting(&self) -> bool {
+        self.wait.is_some()
+    }
+
+    /// At a clean stop: the final checkpoint (unless the newest one already holds this
+    /// state) and the final view.
+    pub fn stop(&mut self, out: &mut Vec<Command>) {
+        // A restored agent that never acted would write its restored state under round 0.
+        let acted = self.view.counters.rounds > 0;
+        if acted || self.last_ckpt_round.is_none() {
+            self.checkpoint(self.round_now, out);
+        }
+        self.emit_view(out);
+    }
+
+    fn on_event(&mut self, now: Duration, ev: Event, out: &mut Vec<Command>) -> Outcome {
+        match ev {
+            Event::Gossip(msg) => self.on_gossip(now, msg, out),
+            Event::Alive { agent, up } => self.on_alive(now, agent, up, out),
+            ev if self.wait.is_some() => {
+                // The round loop is busy with this round's gossip: later rounds wait
+                // their turn, in arrival order.
+                if self.deferred.len() == DEFERRED_EVENTS {
+                    self.deferred.pop_front();
+                    self.view.counters.events_dropped += 1;
+                    self.dirty = true;
+                }
+                self.deferred.push_back(ev);
+                Ok(())
+            }
+            ev => {
+                self.apply(ev, out)?;
+                self.progress(now, out)
+            }
+        }
+    }
+
+    /// A plant or reward event, outside a gossip phase.
+    fn apply(&mut self, ev: Event, out: &mut Vec<Command>) -> Outcome {
+        match ev {
+            Event::Plant(PlantMsg::Prompt { round, s, .. }) => {
+                // Bootstrapping or a restarted plant: a new chain starts at s.
+                self.steps.clear();
+                self.rewards.clear();
+                let resumed = self.agent.steps() > 0;
+                self.agent.start(s);
+                self.view.counters.resyncs += u64::from(resumed);
+                out.push(Command::Log(
+                    Level::INFO,
+                    format!("prompted for round {round}: a new chain starts"),
+                ));
+                self.act(round, out)
+            }
+            Event::Plant(PlantMsg::Step {
+                round,
+                s,
+                actions,
+                means,
+                s_next,
+                ..
+            }) => {
+                let obs = Observation {
+                    round,
+                    s,
+                    actions,
+                    means,
+                    s_next,
+                };
+                self.steps.insert(round, obs);
+                Ok(())
+            }
+            Event::Reward(r) => {
+                self.rewards.insert(r.round, r.reward);
+                Ok(())
+            }
+            Event::Gossip(_) | Event::Alive { .. } => unreachable!("handled by on_event"),
+        }
+    }
+
+    /// Runs what can run now: a gossip phase that is complete ends, rounds whose step
+    /// and reward are both here are processed oldest first, then deferred events are
+    /// handled in order, until a gossip phase waits or nothing is left.
+    fn progress(&mut self, now: Duration, out: &mut Vec<Command>) -> Outcome {
+        loop {
+            if let Some(wait) = &self.wait {
+                if !self.gossip_complete(wait) {
+                    return Ok(());
+                }
+                self.end_wait(now, false, out)?;
+                continue;
+            }
+            if let Some(round) = self
+                .steps
+                .keys()
+                .copied()
+                .find(|r| self.rewards.contains_key(r))
+            {
+                let obs = self.steps.remove(&round).expect("present");
+                let reward = self.rewards.remove(&round).expect("present");
+                self.steps.retain(|r, _| *r > round);
+                self.rewards.retain(|r, _| *r > round);
+                self.on_round(now, obs, reward, out)?;
+                continue;
+            }
+            while self.steps.len() > PENDING_ROUNDS {
+                self.steps.pop_first();
+            }
+            while self.rewards.len() > PENDING_ROUNDS {
+                self.rewards.pop_first();
+            }
+            let Some(ev) = self.deferred.pop_front() else {
+                return Ok(());
+            };
+            self.apply(ev, out)?;
+        }
+    }
+
+    /// Round `obs.round` has its step and reward: learn, then gossip (or finish at once
+    /// when the round completed no transition).
+    fn on_round(
+        &mut self,
+        now: Duration,
+        obs: Observation,
+        reward: f64,
+        out: &mut Vec<Command>,
+    ) -> Outcome {
+        let model = self.agent.model().clone();
+        let point = Arc::new(model.point(obs.s, &obs.actions, &obs.means));
+        let graph = model.topology.graph(obs.round);
+        let gossip = match self.agent.observe(&obs, reward, point.clone(), &graph) {
+            Ok(g) => g,
+            Err(AgentError::OutOfSequence(_)) => {
+                // Missed rounds (or a restart): a new chain begins with this observation.
+                self.agent.resync();
+                self.view.counters.resyncs += 1;
+                out.push(Command::Log(
+                    Level::DEBUG,
+                    format!(
+                        "round {}: resync (the step does not continue the chain)",
+                        obs.round
+                    ),
+                ));
+                self.agent.observe(&obs, reward, point, &graph)?
+            }
+            Err(e) => return Err(e),
+        };
+        let round = obs.round;
+        let Some(g) = gossip else {
+            return self.finish_round(now, round, now, out);
+        };
+        let payload = protocol::encode_round(&GossipMsg {
+            v: PROTOCOL_VERSION,
+            round,
+            from: self.me,
+            degree: g.degree,
+            w: g.wt.iter().copied().collect(),
+        });
+        let intended = self.agent.pending_neighbours().to_vec();
+        for &to in &intended {
+            out.push(Command::Gossip {
+                to,
+                payload: payload.clone(),
+            });
+        }
+        self.view.counters.gossip_sent += intended.len() as u64;
+        self.view.counters.gossip_bytes_sent += (payload.len() * intended.len()) as u64;
+        self.wait = Some(GossipWait {
+            round,
+            intended,
+            deadline: now + self.gossip_deadline,
+            started: now,
+        });
+        Ok(())
+    }
+
+    /// Every expected neighbour (intended ∩ alive) delivered the round (or a later one).
+    fn gossip_complete(&self, wait: &GossipWait) -> bool {
+        wait.intended.iter().all(|j| {
+            !self.alive.contains(j) || self.inbox.get(j).is_some_and(|m| m.round >= wait.round)
+        })
+    }
+
+    /// Ends the gossip phase: mix with what arrived for the round, then finish it.
+    fn end_wait(&mut self, now: Duration, timed_out: bool, out: &mut Vec<Command>) -> Outcome {
+        let wait = self.wait.take().expect("a gossip phase is in progress");
+        let heard: Vec<&GossipMsg> = wait
+            .intended
+            .iter()
+            .filter_map(|j| self.inbox.get(j))
+            .filter(|m| m.round == wait.round)
+            .collect();
+        let vectors: Vec<DVector<f64>> = heard
+            .iter()
+            .map(|m| DVector::from_column_slice(&m.w))
+            .collect();
+        let received: Vec<Received<'_>> = heard
+            .iter()
+            .zip(&vectors)
+            .map(|(m, w)| Received {
+                id: m.from,
+                round: m.round,
+                degree: m.degree,
+                wt: w,
+            })
+            .collect();
+        let report = self
+            .agent
+            .mix(&received)
+            .expect("a pending update exists after learning");
+        let v = &mut self.view;
+        v.degree = wait.intended.len();
+        v.neighbours = report
+            .weights
+            .iter()
+            .map(|(j, _)| *j)
+            .filter(|j| *j != self.me)
+            .collect();
+        for &j in &v.neighbours {
+            *v.mixed_from.entry(j).or_default() += 1;
+        }
+        v.counters.clipped += report.clipped as u64;
+        v.weights = report.weights;
+        v.missing = report.missing;
+        v.disagreement = report.disagreement;
+        v.counters.gossip_timeouts += u64::from(timed_out);
+        v.counters.gossip_ms_sum += millis(now.saturating_sub(wait.started));
+        self.finish_round(now, wait.round, wait.started, out)
+    }
+
+    /// After round `round`'s learning (and mixing): act for the next round, report,
+    /// checkpoint when due.
+    fn finish_round(
+        &mut self,
+        now: Duration,
+        round: u64,
+        started: Duration,
+        out: &mut Vec<Command>,
+    ) -> Outcome {
+        self.act(round + 1, out)?;
+        let took = now.saturating_sub(started).as_secs_f64();
+        let v = &self.view;
+        out.push(Command::Telemetry(TelemetryMsg {
+            v: PROTOCOL_VERSION,
+            round: round + 1,
+            agent: self.me,
+            steps: v.steps,
+            mu: v.mu,
+            td_error: v.td_error,
+            degree: v.degree,
+            neighbours: v.neighbours.clone(),
+            missing: v.missing.clone(),
+            disagreement: v.disagreement,
+            q_probe: v.q_probe,
+            round_seconds: took,
+        }));
+        self.view.counters.round_ms_sum += took * 1e3;
+        self.view.counters.timed_rounds += 1;
+        // Every `checkpoint_every` rounds since the last checkpoint (not `round % every`:
+        // after missed rounds that would skip checkpoints).
+        if self
+            .last_ckpt_round
+            .is_none_or(|last| round + 1 >= last + self.checkpoint_every)
+        {
+            self.checkpoint(round + 1, out);
+        }
+        Ok(())
+    }
+
+    /// Samples and publishes the action for `round`.
+    fn act(&mut self, round: u64, out: &mut Vec<Command>) -> Outcome {
+        let action = self.agent.act()?;
+        out.push(Command::Action(ActionMsg {
+            v: PROTOCOL_VERSION,
+            round,
+            agent: self.me,
+            a: action.a,
+            eta: action.eta,
+        }));
+        self.round_now = round;
+        self.refresh_learning_view();
+        self.view.round = round;
+        self.view.counters.rounds += 1;
+        Ok(())
+    }
+
+    fn checkpoint(&mut self, round: u64, out: &mut Vec<Command>) {
+        if self.last_ckpt_round == Some(round) {
+            return;
+        }
+        out.push(Command::Checkpoint {
+            round,
+            snapshot: Box::new(self.agent.snapshot()),
+        });
+        self.last_ckpt_round = Some(round);
+        self.view.checkpoint_round = Some(round);
+        self.dirty = true;
+    }
+
+    fn on_gossip(&mut self, now: Duration, msg: GossipMsg, out: &mut Vec<Command>) -> Outcome {
+        let verdict = if msg.from >= self.n || msg.from == self.me {
+            Some(Reject::Sender)
+        } else if msg.round < self.round_now {
+            Some(Reject::Stale)
+        } else if msg.round > self.round_now + GOSSIP_AHEAD {
+            Some(Reject::Future)
+        } else {
+            None
+        };
+        self.dirty = true;
+        if let Some(r) = verdict {
+            self.reject(r, &msg, out);
+            return Ok(());
+        }
+        // Keep the newest round per neighbour (never a FIFO that could block).
+        if self
+            .inbox
+            .get(&msg.from)
+            .is_none_or(|old| old.round <= msg.round)
+        {
+            self.inbox.insert(msg.from, msg);
+        }
+        self.view.counters.gossip_received += 1;
+        self.progress(now, out)
+    }
+
+    /// Counts a gossip message outside the round window. Right after a restart (this
+    /// agent's or a neighbour's) such messages are expected: debug, once per burst.
+    fn reject(&mut self, r: Reject, msg: &GossipMsg, out: &mut Vec<Command>) {
+        let count = self
+            .view
+            .counters
+            .rejected
+            .entry(r.as_str().to_owned())
+            .or_default();
+        *count += 1;
+        if count.is_power_of_two() {
+            out.push(Command::Log(
+                Level::DEBUG,
+                format!(
+                    "gossip from {} for round {} at round {}: {r} ({count} so far)",
+                    msg.from, msg.round, self.round_now
+                ),
+            ));
+        }
+    }
+
+    fn on_alive(
+        &mut self,
+        now: Duration,
+        agent: usize,
+        up: bool,
+        out: &mut Vec<Command>,
+    ) -> Outcome {
+        if agent >= self.n {
+            return Ok(());
+        }
+        let changed = if up {
+            self.alive.insert(agent)
+        } else {
+            self.alive.remove(&agent)
+        };
+        if changed {
+            self.view.peers_alive = self.alive.iter().copied().collect();
+            self.dirty = true;
+        }
+        // A neighbour that went away is no longer waited for.
+        self.progress(now, out)
+    }
+
+    /// Every other agent is seen alive.
+    fn all_seen(&self) -> bool {
+        let seen = self.alive.iter().filter(|&&j| j != self.me).count();
+        seen + 1 >= self.n
+    }
+
+    fn ready_due(&self) -> Option<Duration> {
+        match (self.ready, self.all_seen()) {
+            (true, _) => None,
+            (false, true) => Some(self.created),
+            (false, false) => Some(self.created + self.start_timeout),
+        }
+    }
+
+    fn check_ready(&mut self, now: Duration, out: &mut Vec<Command>) {
+        if self.ready_due().is_some_and(|at| now >= at) {
+            self.ready = true;
+            let seen = self.alive.iter().filter(|&&j| j != self.me).count();
+            out.push(Command::DeclareReady);
+            out.push(Command::Log(
+                Level::INFO,
+                format!("ready ({seen} of the {} other agents seen)", self.n - 1),
+            ));
+        }
+    }
+
+    fn refresh_learning_view(&mut self) {
+        let v = &mut self.view;
+        v.q_probe = self.probe.q(self.agent.w());
+        v.steps = self.agent.steps();
+        v.theta = self.agent.theta().to_vec();
+        v.w = self.agent.w().iter().copied().collect();
+        v.mu = self.agent.mu();
+        v.td_error = self.agent.last_td_error();
+        self.dirty = true;
+    }
+
+    fn emit_view(&mut self, out: &mut Vec<Command>) {
+        self.dirty = false;
+        out.push(Command::View(Box::new(self.view.clone())));
+    }
+}
+
+/// What a step of the round logic returns: an error stops the agent.
+type Outcome = Result<(), AgentError>;
+
+fn millis(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+impl Core for AgentCore {
+    type Event = Event;
+    type Command = Command;
+
+    fn handle(&mut self, now: Duration, input: Input<Event>, out: &mut Vec<Command>) {
+        if self.failed {
+            return;
+        }
+        let emitted = out.len();
+        // A deadline that has passed counts first, whatever the input: under a steady
+        // stream of events the timer may come late, and the outcome must not depend on it.
+        let mut result = match &self.wait {
+            Some(w) if now >= w.deadline => self
+                .end_wait(now, true, out)
+                .and_then(|()| self.progress(now, out)),
+            _ => Ok(()),
+        };
+        if let (Ok(()), Input::Event(ev)) = (&result, input) {
+            result = self.on_event(now, ev, out);
+        }
+        if let Err(e) = result {
+            self.failed = true;
+            out.push(Command::Fail(e));
+            return;
+        }
+        self.check_ready(now, out);
+        // Whatever emitted a command changed the view too (counters, round, parameters).
+        if self.dirty || out.len() > emitted {
+            self.emit_view(out);
+        }
+    }
+
+    fn wake_at(&self) -> Option<Duration> {
+        if self.failed {
+            return None;
+        }
+        let gossip = self.wait.as_ref().map(|w| w.deadline);
+        match (gossip, self.ready_due()) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use marl_core::{Model, RunConfig, TopologySpec};
+    use protocol::Timing;
+
+    const DEADLINE: Duration = Duration::from_millis(400);
+    const START: Duration = Duration::from_millis(30_000);
+
+    fn spec(n: usize, every: u64) -> RunSpec {
+        RunSpec {
+            v: PROTOCOL_VERSION,
+            run: "t".into(),
+            config: RunConfig {
+                n,
+                topology: TopologySpec::Full,
+                ..RunConfig::default()
+            },
+            timing: Timing {
+                gossip_deadline_ms: DEADLINE.as_millis() as u64,
+                start_timeout_ms: START.as_millis() as u64,
+                ..Timing::default()
+            },
+            checkpoint_every: every,
+        }
+    }
+
+    /// The state the plant is in at `round` (any chain will do: the agent only checks
+    /// that a step starts where the previous one ended).
+    fn s_of(round: u64) -> f64 {
+        0.1 + 0.01 * round as f64
+    }
+
+    /// Agent 0 of a full graph on simulated time.
+    struct Rig {
+        core: AgentCore,
+        now: Duration,
+        n: usize,
+        k: usize,
+    }
+
+    impl Rig {
+        fn new(n: usize, every: u64) -> Self {
+            Self::restored(n, every, None)
+        }
+
+        fn restored(n: usize, every: u64, from: Option<(AgentSnapshot, u64)>) -> Self {
+            let spec = spec(n, every);
+            let model = Model::new(spec.config.clone()).unwrap();
+            let k = model.k;
+            let (agent, restored) = match from {
+                None => (Agent::new(model, 0), None),
+                Some((snap, round)) => (
+                    Agent::restore(model, snap).unwrap(),
+                    Some(Restored {
+                        round,
+                        from_previous: false,
+                    }),
+                ),
+            };
+            let core = AgentCore::new(agent, &spec, restored, Duration::ZERO);
+            Self {
+                core,
+                now: Duration::ZERO,
+                n,
+                k,
+            }
+        }
+
+        fn feed(&mut self, ev: Event) -> Vec<Command> {
+            let mut out = Vec::new();
+            self.core.handle(self.now, Input::Event(ev), &mut out);
+            out
+        }
+
+        /// Moves the clock to the armed deadline and delivers the timer.
+        fn fire(&mut self) -> Vec<Command> {
+            self.now = self.core.wake_at().expect("a deadline is armed");
+            let mut out = Vec::new();
+            self.core.handle(self.now, Input::Timer, &mut out);
+            out
+        }
+
+        fn later(&mut self, ms: u64) {
+            self.now += Duration::from_millis(ms);
+        }
+
+        fn all_alive(&mut self) -> Vec<Command> {
+            (0..self.n).flat_map(|j| self.alive(j, true)).collect()
+        }
+
+        fn alive(&mut self, agent: usize, up: bool) -> Vec<Command> {
+            self.feed(Event::Alive { agent, up })
+        }
+
+        fn prompt(&mut self, round: u64) -> Vec<Command> {
+            self.feed(prompt(round))
+        }
+
+        fn step(&mut self, round: u64) -> Vec<Command> {
+            let n = self.n;
+            self.feed(step(n, round))
+        }
+
+        fn reward(&mut self, round: u64) -> Vec<Command> {
+            self.feed(reward(round, -0.5))
+        }
+
+        fn gossip(&mut self, from: usize, round: u64) -> Vec<Command> {
+            let (n, k) = (self.n, self.k);
+            self.feed(Event::Gossip(GossipMsg {
+                v: PROTOCOL_VERSION,
+                round,
+                from,
+                degree: n - 1,
+                w: vec![0.01 * from as f64; k],
+            }))
+        }
+
+        /// Step and reward of `round`, then every neighbour's gossip.
+        fn round(&mut self, round: u64) -> Vec<Command> {
+            let mut out = self.step(round);
+            out.extend(self.reward(round));
+            for j in gossip_to(&out) {
+                out.extend(self.gossip(j, round));
+            }
+            out
+        }
+
+        /// Everyone alive, Prompt at 0, rounds `0..rounds` complete.
+        fn running(n: usize, every: u64, rounds: u64) -> Self {
+            let mut rig = Self::new(n, every);
+            rig.all_alive();
+            rig.prompt(0);
+            for r in 0..rounds {
+                rig.round(r);
+            }
+            rig
+        }
+    }
+
+    fn prompt(round: u64) -> Event {
+        Event::Plant(PlantMsg::Prompt {
+            v: PROTOCOL_VERSION,
+            round,
+            s: s_of(round),
+        })
+    }
+
+    fn step(n: usize, round: u64) -> Event {
+        Event::Plant(PlantMsg::Step {
+            v: PROTOCOL_VERSION,
+            round,
+            s: s_of(round),
+            actions: vec![0.1; n],
+            means: vec![0.0; n],
+            s_next: s_of(round + 1),
+            missing: vec![],
+        })
+    }
+
+    fn reward(round: u64, reward: f64) -> Event {
+        Event::Reward(RewardMsg {
+            v: PROTOCOL_VERSION,
+            round,
+            agent: 0,
+            reward,
+        })
+    }
+
+    fn actions(out: &[Command]) -> Vec<u64> {
+        out.iter()
+            .filter_map(|c| match c {
+                Command::Action(a) => Some(a.round),
+                _ => None,
+            })
+            .collect()
+    }
+
+    fn gossip_to(out: &[Command]) -> Vec<usize> {
+        out.iter()
+            .filter_map(|c| match c {
+                Command::Gossip { to, .. } => Some(*to),
+                _ => None,
+            })
+            .collect()
+    }
+
+    fn checkpoints(out: &[Command]) -> Vec<u64> {
+        out.iter()
+            .filter_map(|c| match c {
+                Command::Checkpoint { round, .. } => Some(*round),
+                _ => None,
+            })
+            .collect()
+    }
+
+    fn view(out: &[Command]) -> &AgentView {
+        out.iter()
+            .rev()
+            .find_map(|c| match c {
+                Command::View(v) => Some(&**v),
+                _ => None,
+            })
+            .expect("a view was emitted")
+    }
+
+    fn warnings(out: &[Command]) -> usize {
+        out.iter()
+            .filter(|c| matches!(c, Command::Log(l, _) if *l <= Level::WARN))
+            .count()
+    }
+
+    #[test]
+    fn a_step_pairs_with_its_reward_in_either_order() {
+        let mut rig = Rig::new(3, 100);
+        rig.all_alive();
+        assert_eq!(actions(&rig.prompt(0)), [0]);
+        // Step before its reward: nothing until the reward arrives.
+        assert!(actions(&rig.step(0)).is_empty());
+        let out = rig.reward(0);
+        // Round 0 completes no transition: no gossip, the next action at once.
+        assert!(gossip_to(&out).is_empty());
+        assert_eq!(actions(&out), [1]);
+        assert!(
+            out.iter()
+                .any(|c| matches!(c, Command::Telemetry(t) if t.round == 1))
+        );
+        // Reward before its step.
+        assert!(rig.reward(1).iter().all(|c| matches!(c, Command::View(_))));
+        let out = rig.step(1);
+        assert_eq!(gossip_to(&out), [1, 2]);
+        assert!(actions(&out).is_empty(), "the round waits for its gossip");
+        assert!(rig.core.is_waiting());
+        assert_eq!(view(&out).counters.gossip_sent, 2);
+    }
+
+    #[test]
+    fn gossip_from_every_neighbour_ends_the_round_and_is_mixed() {
+        let mut rig = Rig::running(3, 100, 1);
+        rig.step(1);
+        let out = rig.reward(1);
+        let payload_len = match &out[0] {
+            Command::Gossip { payload, .. } => payload.len(),
+            other => panic!("gossip first, got {other:?}"),
+        };
+        rig.later(5);
+        assert!(actions(&rig.gossip(1, 1)).is_empty());
+        rig.later(5);
+        let out = rig.gossip(2, 1);
+        assert_eq!(actions(&out), [2]);
+        let v = view(&out);
+        assert_eq!(v.neighbours, [1, 2]);
+        assert!(v.missing.is_empty());
+        assert_eq!(v.counters.gossip_received, 2);
+        assert_eq!(v.counters.gossip_timeouts, 0);
+        assert_eq!(v.counters.gossip_bytes_sent, 2 * payload_len as u64);
+        assert_eq!(v.mixed_from.get(&2), Some(&1));
+        assert_eq!(v.steps, 1);
+        // Timing from the values passed in: the round took the 10 ms of its gossip phase.
+        assert!((v.counters.gossip_ms_sum - 10.0).abs() < 1e-9);
+        let telemetry = out.iter().find_map(|c| match c {
+            Command::Telemetry(t) => Some(t),
+            _ => None,
+        });
+        assert!((telemetry.unwrap().round_seconds - 0.010).abs() < 1e-12);
+        assert_eq!(rig.core.wake_at(), None);
+    }
+
+    #[test]
+    fn a_neighbour_that_never_delivers_is_cut_at_the_armed_deadline() {
+        let mut rig = Rig::running(3, 100, 1);
+        rig.later(7);
+        let started = rig.now;
+        rig.step(1);
+        rig.reward(1);
+        assert_eq!(rig.core.wake_at(), Some(started + DEADLINE));
+        rig.later(3);
+        rig.gossip(1, 1);
+        // An early timer (not how drive calls it, but harmless) changes nothing.
+        let mut out = Vec::new();
+        rig.core.handle(rig.now, Input::Timer, &mut out);
+        assert!(actions(&out).is_empty());
+        let out = rig.fire();
+        assert_eq!(rig.now, started + DEADLINE);
+        assert_eq!(actions(&out), [2]);
+        let v = view(&out);
+        assert_eq!(v.neighbours, [1]);
+        assert_eq!(v.missing, [2]);
+        assert_eq!(v.counters.gossip_timeouts, 1);
+        assert_eq!(v.degree, 2);
+        // Its late message is for a round gone by: stale, never mixed.
+        let out = rig.gossip(2, 1);
+        assert_eq!(view(&out).counters.rejected.get("stale"), Some(&1));
+        assert_eq!(view(&out).mixed_from.get(&2), None);
+        assert_eq!(warnings(&out), 0);
+    }
+
+    #[test]
+    fn a_deadline_passed_counts_before_the_event_that_comes_after_it() {
+        let mut rig = Rig::running(3, 100, 1);
+        rig.step(1);
+        rig.reward(1);
+        rig.gossip(1, 1);
+        // The loop was busy past the deadline; agent 2's gossip is the next input.
+        rig.later(DEADLINE.as_millis() as u64 + 1);
+        let out = rig.gossip(2, 1);
+        assert_eq!(actions(&out), [2]);
+        assert_eq!(view(&out).counters.gossip_timeouts, 1);
+        assert_eq!(view(&out).missing, [2]);
+    }
+
+    #[test]
+    fn a_neighbour_going_down_ends_the_wait_at_once() {
+        let mut rig = Rig::running(3, 100, 1);
+        rig.step(1);
+        rig.reward(1);
+        rig.gossip(1, 1);
+        rig.later(20);
+        let out = rig.alive(2, false);
+        assert_eq!(actions(&out), [2]);
+        let v = view(&out);
+        assert_eq!(v.missing, [2]);
+        assert_eq!(v.peers_alive, [0, 1]);
+        assert_eq!(v.counters.gossip_timeouts, 0);
+        // Not alive at the start of the next round: not waited for at all.
+        rig.step(2);
+        let out = rig.reward(2);
+        assert_eq!(
+            gossip_to(&out),
+            [1, 2],
+            "gossip still goes to every intended one"
+        );
+        assert_eq!(actions(&rig.gossip(1, 2)), [3]);
+    }
+
+    #[test]
+    fn stale_and_future_gossip_is_counted_at_debug_and_never_mixed() {
+        let mut rig = Rig::running(3, 100, 3);
+        // Acted for round 3: [3, 5] is the window.
+        rig.step(3);
+        rig.reward(3);
+        let mut out = rig.gossip(1, 2);
+        out.extend(rig.gossip(1, 6));
+        out.extend(rig.gossip(2, 0));
+        let v = view(&out);
+        assert_eq!(v.counters.rejected.get("stale"), Some(&2));
+        assert_eq!(v.counters.rejected.get("future"), Some(&1));
+        assert_eq!(v.counters.gossip_received, 2 * 2, "only rounds 1 and 2's");
+        assert!(rig.core.is_waiting(), "none of them delivers round 3");
+        assert_eq!(warnings(&out), 0);
+        assert!(
+            out.iter()
+                .any(|c| matches!(c, Command::Log(Level::DEBUG, l) if l.contains("stale")))
+        );
+        let out = rig.fire();
+        assert_eq!(view(&out).missing, [1, 2]);
+        assert_eq!(view(&out).neighbours, Vec::<usize>::new());
+    }
+
+    #[test]
+    fn a_future_gossip_is_kept_and_mixed_when_its_round_comes() {
+        let mut rig = Rig::running(3, 100, 1);
+        rig.step(1);
+        rig.reward(1);
+        rig.gossip(1, 1);
+        // Agent 2's round-1 message was lost; its round 2 is ahead, within the window,
+        // and it shows that agent 2 is past round 1: the wait ends without it.
+        let out = rig.gossip(2, 2);
+        assert_eq!(actions(&out), [2]);
+        assert_eq!(view(&out).missing, [2]);
+        // In round 2, agent 2's message is already here.
+        rig.step(2);
+        rig.reward(2);
+        let out = rig.gossip(1, 2);
+        assert_eq!(actions(&out), [3]);
+        assert_eq!(view(&out).neighbours, [1, 2]);
+        assert_eq!(view(&out).mixed_from.get(&2), Some(&1));
+    }
+
+    #[test]
+    fn a_step_that_does_not_continue_the_chain_resyncs() {
+        let mut rig = Rig::running(3, 100, 3);
+        let steps = rig.core.agent().steps();
+        // Rounds 3..6 missed (a rejoin): round 7 starts elsewhere.
+        rig.step(7);
+        let out = rig.reward(7);
+        assert!(
+            gossip_to(&out).is_empty(),
+            "a new chain completes no transition"
+        );
+        assert_eq!(actions(&out), [8]);
+        let v = view(&out);
+        assert_eq!(v.counters.resyncs, 1);
+        assert_eq!(v.steps, steps);
+        assert_eq!(warnings(&out), 0);
+        // The chain goes on from there.
+        let out = rig.round(8);
+        assert_eq!(actions(&out), [9]);
+        assert_eq!(view(&out).steps, steps + 1);
+    }
+
+    #[test]
+    fn a_plant_restart_prompt_clears_pending_and_starts_a_new_chain() {
+        let mut rig = Rig::running(3, 100, 4);
+        rig.step(4); // its reward never comes: the plant went down
+        rig.reward(9); // a reward of a round whose step is lost
+        let out = rig.prompt(2); // the plant resumes its checkpoint at round 2
+        assert_eq!(actions(&out), [2]);
+        assert_eq!(view(&out).counters.resyncs, 1);
+        assert!(rig.core.steps.is_empty() && rig.core.rewards.is_empty());
+        let steps = rig.core.agent().steps();
+        // The new chain: round 2 fills the memory, round 3 learns.
+        assert!(gossip_to(&rig.round(2)).is_empty());
+        let out = rig.round(3);
+        assert_eq!(actions(&out), [4]);
+        assert_eq!(view(&out).steps, steps + 1);
+    }
+
+    #[test]
+    fn plant_events_during_the_gossip_wait_are_handled_after_it_in_order() {
+        let mut rig = Rig::running(3, 100, 2);
+        rig.step(2);
+        rig.reward(2);
+        // The plant moved on without this agent, then restarted.
+        let mut out = rig.step(3);
+        out.extend(rig.reward(3));
+        out.extend(rig.prompt(3));
+        assert!(actions(&out).is_empty(), "all deferred: {out:?}");
+        rig.gossip(1, 2);
+        let out = rig.gossip(2, 2);
+        // Round 2 ends (action 3), round 3 is processed (its step starts where round 2
+        // ended: gossip), ... and the Prompt waits for round 3's gossip.
+        assert_eq!(actions(&out), [3]);
+        assert_eq!(gossip_to(&out), [1, 2]);
+        let out = rig.fire();
+        assert_eq!(
+            actions(&out),
+            [4, 3],
+            "round 3 ends, then the Prompt asks again"
+        );
+        assert!(rig.core.deferred.is_empty());
+    }
+
+    #[test]
+    fn checkpoints_come_every_interval_since_the_last_one_after_missed_rounds() {
+        let mut rig = Rig::new(3, 3);
+        rig.all_alive();
+        rig.prompt(0);
+        let mut written = Vec::new();
+        for r in 0..5 {
+            written.extend(checkpoints(&rig.round(r)));
+        }
+        assert_eq!(written, [1, 4]);
+        // Rounds 5..9 missed; round 10 resyncs and acts for 11 (not 12 = 4 × 3).
+        let mut out = rig.round(10);
+        assert_eq!(checkpoints(&out), [11]);
+        for r in 11..15 {
+            out.extend(rig.round(r));
+        }
+        assert_eq!(checkpoints(&out), [11, 14]);
+        assert_eq!(view(&out).checkpoint_round, Some(14));
+    }
+
+    #[test]
+    fn a_paused_plant_arms_nothing_and_publishes_nothing_until_it_resumes() {
+        let mut rig = Rig::running(3, 100, 3);
+        assert_eq!(rig.core.wake_at(), None);
+        rig.later(60_000);
+        let mut out = Vec::new();
+        rig.core.handle(rig.now, Input::Timer, &mut out);
+        assert!(out.is_empty(), "{out:?}");
+        let out = rig.round(3);
+        assert_eq!(actions(&out), [4]);
+        assert_eq!(view(&out).counters.gossip_timeouts, 0);
+    }
+
+    #[test]
+    fn ready_once_every_other_agent_is_alive() {
+        let mut rig = Rig::new(3, 100);
+        assert_eq!(rig.core.wake_at(), Some(START));
+        let mut out = rig.alive(0, true);
+        out.extend(rig.alive(1, true));
+        assert!(!out.contains(&Command::DeclareReady));
+        let out = rig.alive(2, true);
+        assert!(out.contains(&Command::DeclareReady));
+        assert!(rig.core.is_ready());
+        assert_eq!(rig.core.wake_at(), None);
+        // Once: a later change declares nothing.
+        rig.alive(2, false);
+        assert!(!rig.alive(2, true).contains(&Command::DeclareReady));
+    }
+
+    #[test]
+    fn ready_at_the_start_timeout_with_some_agents_missing() {
+        let mut rig = Rig::new(4, 100);
+        rig.alive(0, true);
+        rig.alive(2, true);
+        rig.later(1000);
+        assert!(!rig.alive(3, false).contains(&Command::DeclareReady));
+        let out = rig.fire();
+        assert_eq!(rig.now, START);
+        assert!(out.contains(&Command::DeclareReady));
+        assert!(
+            out.iter()
+                .any(|c| matches!(c, Command::Log(Level::INFO, l) if l.contains("1 of the 3")))
+        );
+        assert_eq!(rig.core.wake_at(), None);
+        // Readiness does not gate the rounds: a Prompt before it is answered.
+        let mut rig = Rig::new(2, 100);
+        assert_eq!(actions(&rig.prompt(0)), [0]);
+        assert!(!rig.core.is_ready());
+    }
+
+    #[test]
+    fn pending_maps_keep_the_newest_rounds_only() {
+        let mut rig = Rig::running(3, 100, 1);
+        for r in 20..32 {
+            rig.step(r);
+        }
+        assert_eq!(rig.core.steps.len(), PENDING_ROUNDS);
+        assert_eq!(rig.core.steps.keys().next(), Some(&24));
+        for r in 40..52 {
+            rig.reward(r);
+        }
+        assert_eq!(rig.core.rewards.len(), PENDING_ROUNDS);
+        // The dropped steps' rewards find nothing to pair with.
+        rig.reward(21);
+        assert!(actions(&rig.reward(22)).is_empty());
+        // A kept one does (and the older ones go).
+        let out = rig.reward(25);
+        assert_eq!(actions(&out), [26]);
+        assert_eq!(rig.core.steps.keys().next(), Some(&26));
+        assert!(rig.core.rewards.keys().all(|r| *r > 25));
+    }
+
+    #[test]
+    fn deferred_events_are_bounded_oldest_first() {
+        let mut rig = Rig::running(3, 100, 1);
+        rig.step(1);
+        rig.reward(1);
+        for r in 0..DEFERRED_EVENTS as u64 + 5 {
+            rig.step(100 + r);
+        }
+        assert_eq!(rig.core.deferred.len(), DEFERRED_EVENTS);
+        let out = rig.gossip(1, 1);
+        assert_eq!(view(&out).counters.events_dropped, 5);
+    }
+
+    #[test]
+    fn a_duplicate_step_or_reward_changes_nothing() {
+        let mut rig = Rig::running(3, 100, 2);
+        let before = rig.core.agent().snapshot();
+        let mut out = rig.step(1);
+        out.extend(rig.reward(0));
+        assert!(actions(&out).is_empty() && gossip_to(&out).is_empty());
+        assert_eq!(rig.core.agent().snapshot(), before);
+        // The next round proceeds as it would have, and sweeps the duplicates out.
+        let out = rig.round(2);
+        assert_eq!(actions(&out), [3]);
+        assert_eq!(view(&out).counters.resyncs, 0);
+        assert!(rig.core.steps.is_empty() && rig.core.rewards.is_empty());
+    }
+
+    #[test]
+    fn a_restored_agent_counts_its_checkpoint_interval_from_the_restored_round() {
+        let donor = Rig::running(3, 100, 5);
+        let snap = donor.core.agent().snapshot();
+        let mut rig = Rig::restored(3, 10, Some((snap.clone(), 100)));
+        let v = rig.core.view().clone();
+        assert_eq!(v.restored, Some((100, snap.steps)));
+        assert_eq!(v.checkpoint_round, Some(100));
+        assert_eq!(v.theta, snap.theta.to_vec());
+        // Stopped before acting: the checkpoint on disk already holds this state.
+        let mut out = Vec::new();
+        rig.core.stop(&mut out);
+        assert!(checkpoints(&out).is_empty());
+        // The plant is at round 100: no Prompt, the first step starts the chain.
+        rig.all_alive();
+        let mut written = Vec::new();
+        for r in 100..112 {
+            written.extend(checkpoints(&rig.round(r)));
+        }
+        assert_eq!(written, [110]);
+        let mut out = Vec::new();
+        rig.core.stop(&mut out);
+        assert_eq!(checkpoints(&out), [112]);
+        assert_eq!(view(&out).counters.resyncs, 0);
+    }
+
+    #[test]
+    fn a_diverged_critic_stops_the_agent() {
+        let mut rig = Rig::running(3, 100, 1);
+        rig.step(1);
+        rig.feed(reward(1, 0.0));
+        rig.gossip(1, 1);
+        rig.gossip(2, 1);
+        rig.step(2);
+        rig.feed(reward(2, 1e13));
+        rig.gossip(1, 2);
+        rig.gossip(2, 2);
+        let out = rig.round(3);
+        assert!(
+            matches!(out.last(), Some(Command::Fail(AgentError::Diverged(_)))),
+            "{out:?}"
+        );
+        assert_eq!(rig.core.wake_at(), None);
+        assert!(rig.round(4).is_empty(), "nothing after a failure");
+    }
+
+    #[test]
+    fn gossip_from_outside_the_run_is_counted_as_a_bad_sender() {
+        let mut rig = Rig::running(3, 100, 1);
+        let mut out = rig.gossip(0, 1);
+        out.extend(rig.gossip(7, 1));
+        assert_eq!(view(&out).counters.rejected.get("sender"), Some(&2));
+        assert!(rig.core.inbox.is_empty());
+    }
+}

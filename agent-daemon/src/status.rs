@@ -1,0 +1,165 @@
+//! What `/state`, `/metrics` and the `state/<i>` queryable show: the view the core
+//! published last, with the rejections and queue drops the runtime counted itself.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::histogram::Histogram;
+use prometheus_client::registry::Registry;
+use protocol::{AgentView, Reject, RejectCounters};
+use runtime::metrics::{counter, gauge, seconds_histogram};
+
+/// Shared between the executor (which writes the view), zenoh callbacks (which count
+/// decode rejections) and the HTTP handlers and the state queryable (which read).
+#[derive(Debug)]
+pub(crate) struct AgentStatus {
+    /// The core's last view.
+    view: Mutex<AgentView>,
+    /// Messages the callbacks' decoders refused (the core counts stale and future gossip
+    /// in its view; both are merged here).
+    pub(crate) rejects: RejectCounters,
+    /// Events dropped on a full queue (the event sender's counter).
+    dropped: Arc<AtomicU64>,
+    /// Round durations, one observation per round.
+    round_seconds: Histogram,
+}
+
+impl AgentStatus {
+    pub(crate) fn new(view: AgentView, dropped: Arc<AtomicU64>) -> Self {
+        Self {
+            view: Mutex::new(view),
+            rejects: RejectCounters::default(),
+            dropped,
+            round_seconds: seconds_histogram(),
+        }
+    }
+
+    /// Replaces the view with the core's newest.
+    pub(crate) fn set(&self, view: AgentView) {
+        *self.view.lock().expect("view lock") = view;
+    }
+
+    /// One round's duration.
+    pub(crate) fn observe_round(&self, seconds: f64) {
+        self.round_seconds.observe(seconds);
+    }
+
+    /// Rejections by reason: the callbacks' and the core's, every reason listed.
+    fn rejected(&self, view: &AgentView) -> Vec<(&'static str, u64)> {
+        self.rejects
+            .snapshot()
+            .into_iter()
+            .map(|(reason, c)| {
+                let core = view.counters.rejected.get(reason).copied().unwrap_or(0);
+                (reason, c + core)
+            })
+            .collect()
+    }
+
+    /// The core's last view, as it published it.
+    fn core_view(&self) -> AgentView {
+        self.view.lock().expect("view lock").clone()
+    }
+
+    /// The full view.
+    pub(crate) fn view(&self) -> AgentView {
+        self.merged(self.core_view())
+    }
+
+    fn merged(&self, mut v: AgentView) -> AgentView {
+        v.counters.rejected = self
+            .rejected(&v)
+            .into_iter()
+            .filter(|(_, c)| *c > 0)
+            .map(|(r, c)| (r.to_owned(), c))
+            .collect();
+        v.counters.events_dropped += self.dropped.load(Ordering::Relaxed);
+        v
+    }
+}
+
+impl runtime::http::Status for AgentStatus {
+    fn state_json(&self) -> String {
+        serde_json::to_string(&self.view()).expect("view serialises")
+    }
+
+    fn metrics(&self, registry: &mut Registry) {
+        let core = self.core_view();
+        let rejected_by_reason = self.rejected(&core);
+        let v = self.merged(core);
+        let reg = registry.sub_registry_with_label(("agent".into(), v.id.to_string().into()));
+        let c = &v.counters;
+        for (name, help, value) in [
+            ("rounds", "Rounds completed (action sent)", c.rounds),
+            ("learning_steps", "Learning steps done", v.steps),
+            ("gossip_sent", "Gossip messages sent", c.gossip_sent),
+            (
+                "gossip_sent_bytes",
+                "Gossip payload bytes sent",
+                c.gossip_bytes_sent,
+            ),
+            (
+                "gossip_received",
+                "Gossip messages accepted",
+                c.gossip_received,
+            ),
+            (
+                "clipped_vectors",
+                "Received critic vectors scaled down to the run's clip norm before mixing",
+                c.clipped,
+            ),
+            ("resyncs", "Transition chain restarts", c.resyncs),
+            (
+                "gossip_timeouts",
+                "Rounds cut short by the gossip deadline",
+                c.gossip_timeouts,
+            ),
+            (
+                "events_dropped",
+                "Events dropped on a full queue",
+                c.events_dropped,
+            ),
+        ] {
+            counter(reg, &format!("netmarl_agent_{name}"), help, value);
+        }
+        gauge(
+            reg,
+            "netmarl_agent_degree",
+            "Intended degree last round",
+            v.degree as i64,
+        );
+        let rejected = Family::<Vec<(String, String)>, Counter<u64>>::default();
+        for (reason, count) in rejected_by_reason {
+            rejected
+                .get_or_create(&vec![("reason".to_owned(), reason.to_owned())])
+                .inc_by(count);
+        }
+        reg.register(
+            "netmarl_agent_rejected_messages",
+            "Messages rejected, by reason",
+            rejected,
+        );
+        reg.register(
+            "netmarl_agent_round_duration_seconds",
+            "Round processing time (observation to action)",
+            self.round_seconds.clone(),
+        );
+    }
+}
+
+/// Counts a message a callback's decoder refused. A malformed or forged message is for
+/// the user to look at: a warning, once per burst (the first, then every power of two).
+/// Stale and future rounds, expected right after a restart, are debug.
+pub(crate) fn reject(status: &AgentStatus, r: Reject, what: &str) {
+    let count = status.rejects.count(r);
+    if count.is_power_of_two() {
+        match r {
+            Reject::Stale | Reject::Future => {
+                tracing::debug!(reason = r.as_str(), count, "rejected {what} message: {r}");
+            }
+            _ => tracing::warn!(reason = r.as_str(), count, "rejected {what} message: {r}"),
+        }
+    }
+}
