@@ -10,6 +10,9 @@
 //!   commands (`exec.rs`), and tear down in order: final checkpoint, publishers,
 //!   subscribers and queryable, tokens, the HTTP server, the session.
 
+// Long functions hide round logic (clippy.toml sets the threshold at 80 lines).
+#![warn(clippy::too_many_lines)]
+
 use std::future::Future;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -24,7 +27,7 @@ use protocol::zenoh::pubsub::Subscriber;
 use protocol::zenoh::query::Queryable;
 use protocol::zenoh::sample::SampleKind;
 use protocol::zenoh::{self, Wait};
-use protocol::{Keys, NetOptions, RunSpec, SpecError};
+use protocol::{Keys, NetOptions, Reject, RunSpec, SpecError};
 use runtime::events::EventSender;
 use runtime::http::Status;
 use runtime::session::SessionHandle;
@@ -250,12 +253,8 @@ impl Declared {
         status: &Arc<AgentStatus>,
         tx: EventSender<Event>,
     ) -> Result<Self, RuntimeError> {
-        let subscribers = vec![
-            plant_subscriber(session, keys, model.cfg.n, status, tx.clone()).await?,
-            reward_subscriber(session, keys, me, status, tx.clone()).await?,
-            gossip_subscriber(session, keys, model, me, status, tx.clone()).await?,
-            alive_subscriber(session, keys, tx).await?,
-        ];
+        let mut subscribers = message_subscribers(session, keys, model, me, status, &tx).await?;
+        subscribers.push(alive_subscriber(session, keys, tx).await?);
         let state = state_queryable(session, keys, me, status).await?;
         // Presence last, after every subscriber and the queryable: declarations travel in
         // order on each link, so a peer that sees this token already routes gossip to us
@@ -305,76 +304,73 @@ impl Declared {
 
 // The callbacks below decode, validate and queue; they never block and never decide.
 
-async fn plant_subscriber(
+/// A subscriber on `key` whose callback turns a sample into an event with `decode`, or
+/// counts why it could not.
+async fn subscribe(
     session: &zenoh::Session,
-    keys: &Keys,
-    n: usize,
+    key: String,
+    what: &'static str,
     status: &Arc<AgentStatus>,
     tx: EventSender<Event>,
+    decode: impl Fn(&str, &[u8]) -> Result<Event, Reject> + Send + Sync + 'static,
 ) -> Result<Subscriber<()>, RuntimeError> {
     let st = status.clone();
     session
-        .declare_subscriber(keys.plant())
-        .callback(
-            move |sample| match wire::decode_plant(&sample.payload().to_bytes(), n) {
-                Ok(msg) => tx.send(Event::Plant(msg)),
-                Err(r) => reject(&st, r, "plant"),
-            },
-        )
-        .await
-        .zenoh("declare the plant subscriber")
-}
-
-async fn reward_subscriber(
-    session: &zenoh::Session,
-    keys: &Keys,
-    me: usize,
-    status: &Arc<AgentStatus>,
-    tx: EventSender<Event>,
-) -> Result<Subscriber<()>, RuntimeError> {
-    let st = status.clone();
-    let kr = keys.clone();
-    session
-        .declare_subscriber(keys.reward(me))
+        .declare_subscriber(key)
         .callback(move |sample| {
-            let key = kr
-                .parse_agent("reward", sample.key_expr().as_str())
-                .unwrap_or(usize::MAX);
-            match wire::decode_reward(&sample.payload().to_bytes(), key, me) {
-                Ok(msg) => tx.send(Event::Reward(msg)),
-                Err(r) => reject(&st, r, "reward"),
+            let bytes = sample.payload().to_bytes();
+            match decode(sample.key_expr().as_str(), &bytes) {
+                Ok(ev) => tx.send(ev),
+                Err(r) => reject(&st, r, what),
             }
         })
         .await
-        .zenoh("declare the reward subscriber")
+        .zenoh(format!("declare the {what} subscriber"))
 }
 
-async fn gossip_subscriber(
+/// The plant's messages, this agent's reward and its neighbours' gossip.
+async fn message_subscribers(
     session: &zenoh::Session,
     keys: &Keys,
     model: &Model,
     me: usize,
     status: &Arc<AgentStatus>,
-    tx: EventSender<Event>,
-) -> Result<Subscriber<()>, RuntimeError> {
+    tx: &EventSender<Event>,
+) -> Result<Vec<Subscriber<()>>, RuntimeError> {
     let (n, k) = (model.cfg.n, model.k);
-    let st = status.clone();
+    let plant = subscribe(
+        session,
+        keys.plant(),
+        "plant",
+        status,
+        tx.clone(),
+        move |_, b| wire::decode_plant(b, n).map(Event::Plant),
+    );
+    let kr = keys.clone();
+    let reward = subscribe(
+        session,
+        keys.reward(me),
+        "reward",
+        status,
+        tx.clone(),
+        move |key, b| {
+            let from = kr.parse_agent("reward", key).unwrap_or(usize::MAX);
+            wire::decode_reward(b, from, me).map(Event::Reward)
+        },
+    );
     let kg = keys.clone();
-    session
-        .declare_subscriber(keys.gossip_to(me))
-        .callback(move |sample| {
-            let Some((from, to)) = kg.parse_gossip(sample.key_expr().as_str()) else {
-                reject(&st, protocol::Reject::Sender, "gossip");
-                return;
-            };
-            let bytes = sample.payload().to_bytes();
-            match wire::decode_gossip(&bytes, from, to, me, n, k, ANY_ROUND) {
-                Ok(msg) => tx.send(Event::Gossip(msg)),
-                Err(r) => reject(&st, r, "gossip"),
-            }
-        })
-        .await
-        .zenoh("declare the gossip subscriber")
+    let gossip = subscribe(
+        session,
+        keys.gossip_to(me),
+        "gossip",
+        status,
+        tx.clone(),
+        move |key, b| {
+            let (from, to) = kg.parse_gossip(key).ok_or(Reject::Sender)?;
+            wire::decode_gossip(b, from, to, me, n, k, ANY_ROUND).map(Event::Gossip)
+        },
+    );
+    Ok(vec![plant.await?, reward.await?, gossip.await?])
 }
 
 async fn alive_subscriber(
