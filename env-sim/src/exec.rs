@@ -6,6 +6,7 @@ use std::sync::Arc;
 
 use protocol::checkpoint;
 use protocol::zenoh::Wait;
+use protocol::zenoh::pubsub::Publisher;
 use runtime::{Executor, Flow, RuntimeError, ZenohResult};
 use tracing::{debug, info, warn};
 
@@ -28,22 +29,12 @@ impl Executor<Command> for Exec {
 
     fn execute(&mut self, command: Command) -> Result<Flow, RuntimeError> {
         match command {
-            Command::Plant(msg) => self
-                .pubs
-                .plant
-                .put(protocol::encode_round(&msg))
-                .wait()
-                .zenoh("publish plant")?,
-            Command::Reward(msg) => self.pubs.rewards[msg.agent]
-                .put(protocol::encode_round(&msg))
-                .wait()
-                .zenoh(format!("publish reward {}", msg.agent))?,
-            Command::Status(msg) => self
-                .pubs
-                .status
-                .put(protocol::encode(&msg))
-                .wait()
-                .zenoh("publish plant status")?,
+            Command::Plant(msg) => put(&self.pubs.plant, protocol::encode_round(&msg), "plant")?,
+            Command::Reward(msg) => {
+                let publisher = &self.pubs.rewards[msg.agent];
+                put(publisher, protocol::encode_round(&msg), "reward")?
+            }
+            Command::Status(msg) => put(&self.pubs.status, protocol::encode(&msg), "status")?,
             Command::Checkpoint(ck) => {
                 checkpoint::save(&self.ckpt_path, CHECKPOINT_FORMAT, ck.round, &*ck)?
             }
@@ -65,6 +56,14 @@ impl Executor<Command> for Exec {
         }
         Ok(Flow::Continue)
     }
+}
+
+/// One put on a declared publisher (`what`: which, for the error).
+fn put(publisher: &Publisher<'static>, bytes: Vec<u8>, what: &str) -> Result<(), RuntimeError> {
+    publisher
+        .put(bytes)
+        .wait()
+        .zenoh(format!("publish on the {what} key"))
 }
 
 fn log(line: LogLine) {
