@@ -46,11 +46,7 @@ impl Model {
     /// `probe.q(w)` is the Q estimate tracked by `replicate` and the dashboard.
     pub fn probe_point(&self) -> CriticPoint {
         let n = self.cfg.n;
-        self.point(
-            Q_PROBE_STATE,
-            &vec![Q_PROBE_ACTION; n],
-            &vec![0.0; n],
-        )
+        self.point(Q_PROBE_STATE, &vec![Q_PROBE_ACTION; n], &vec![0.0; n])
     }
 
     /// The critic point at `(s, a, means)` for this run's preset.
