@@ -1,15 +1,19 @@
 //! The HTTP surface: REST JSON under `/api/v1`, `/metrics`, the page at `/`. Every route
 //! is registered through `utoipa_axum::routes!`, so the OpenAPI document at
 //! `/api/v1/openapi.json` lists exactly the routes the router serves.
+//!
+//! The axum state is [`AppState`]: the picture ([`Hub`]) and the I/O handles ([`Io`]:
+//! history, token, peers and the state-query machinery), so the router runs in tests on
+//! a hand-fed hub and a fake [`Peers`].
 
 use std::sync::Arc;
 use std::time::Duration;
 
 use axum::Json;
 use axum::extract::{Path, Query, State};
-use axum::http::{HeaderMap, StatusCode, header};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use protocol::{AgentView, Command, ControlReply, ControlRequest, PROTOCOL_VERSION};
+use protocol::{AgentView, Command, ControlReply};
 use serde::{Deserialize, Serialize};
 use subtle::ConstantTimeEq;
 use tower_http::limit::RequestBodyLimitLayer;
@@ -19,7 +23,10 @@ use utoipa::{IntoParams, Modify, OpenApi, ToSchema};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
+use crate::db::History;
 use crate::hub::{AgentRow, Hub, RunStatus, TopologyView, series_catalogue};
+use crate::peers::{PeerError, Peers};
+use crate::states::StateQueries;
 
 /// Largest request body accepted, bytes (larger: 413).
 pub const BODY_LIMIT: usize = 16 * 1024;
@@ -27,6 +34,72 @@ pub const BODY_LIMIT: usize = 16 * 1024;
 pub const REQUEST_TIMEOUT: Duration = Duration::from_secs(10);
 /// Most points one history series returns.
 pub const MAX_POINTS: u64 = 2000;
+/// The header with the age of a served agent state in milliseconds (`Age` has seconds).
+pub const AGE_MS: &str = "x-netmarl-age-ms";
+
+/// The dashboard's I/O handles: what the handlers reach outside the picture.
+pub struct Io {
+    /// The history database (none: `/api/v1/history` answers 503).
+    pub(crate) history: Option<History>,
+    /// The bearer token of the mutating endpoints (none: they answer 401).
+    token: Option<String>,
+    /// The run's peers (zenoh, or a test's fake).
+    peers: Arc<dyn Peers>,
+    /// Single-flight, age-bounded agent state queries over `peers`.
+    states: StateQueries,
+}
+
+impl Io {
+    /// The handles of a run with `n` agents.
+    pub fn new(
+        n: usize,
+        peers: Arc<dyn Peers>,
+        history: Option<History>,
+        token: Option<String>,
+    ) -> Self {
+        Self {
+            history,
+            token: token.filter(|t| !t.is_empty()),
+            states: StateQueries::new(n, peers.clone()),
+            peers,
+        }
+    }
+
+    /// The same, serving agent states up to `max_age` old (tests: zero, or an hour).
+    pub fn with_max_state_age(mut self, max_age: Duration) -> Self {
+        self.states = self.states.with_max_age(max_age);
+        self
+    }
+
+    /// The history database, if any.
+    pub fn history(&self) -> Option<&History> {
+        self.history.as_ref()
+    }
+
+    /// The state-query machinery.
+    pub fn states(&self) -> &StateQueries {
+        &self.states
+    }
+}
+
+/// The axum state: the picture and the I/O handles.
+#[derive(Clone)]
+pub struct AppState {
+    /// The live picture.
+    pub hub: Arc<Hub>,
+    /// The I/O handles.
+    pub io: Arc<Io>,
+}
+
+impl AppState {
+    /// The state of `hub` served with `io`.
+    pub fn new(hub: Arc<Hub>, io: Io) -> Self {
+        Self {
+            hub,
+            io: Arc::new(io),
+        }
+    }
+}
 
 /// A JSON error body: `{"error": "..."}`.
 #[derive(Debug, Serialize, ToSchema)]
@@ -45,6 +118,15 @@ impl ApiError {
     }
 }
 
+impl From<PeerError> for ApiError {
+    fn from(e: PeerError) -> Self {
+        match e {
+            PeerError::Unavailable(why) => Self::new(StatusCode::SERVICE_UNAVAILABLE, why),
+            PeerError::Refused(why) => Self::new(StatusCode::BAD_GATEWAY, why),
+        }
+    }
+}
+
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let mut r = (self.0, Json(ErrorBody { error: self.1 })).into_response();
@@ -58,7 +140,7 @@ impl IntoResponse for ApiError {
     }
 }
 
-type Hs = State<Arc<Hub>>;
+type Hs = State<AppState>;
 
 #[derive(OpenApi)]
 #[openapi(
@@ -83,7 +165,7 @@ impl Modify for BearerAuth {
 }
 
 /// The dashboard's router: every route, the OpenAPI document, body limit and timeout.
-pub fn router(hub: Arc<Hub>) -> axum::Router {
+pub fn router(state: AppState) -> axum::Router {
     let (router, api) = OpenApiRouter::with_openapi(ApiDoc::openapi())
         .routes(routes!(page))
         .routes(routes!(app_js))
@@ -98,7 +180,7 @@ pub fn router(hub: Arc<Hub>) -> axum::Router {
         .routes(routes!(pause))
         .routes(routes!(resume))
         .routes(routes!(openapi_json))
-        .with_state(hub)
+        .with_state(state)
         .split_for_parts();
     let doc = Arc::new(
         api.to_pretty_json()
@@ -148,81 +230,62 @@ async fn healthz() -> &'static str {
 
 /// Prometheus metrics (OpenMetrics text): run gauges and per-agent series labelled by `agent`.
 #[utoipa::path(get, path = "/metrics", responses((status = 200, description = "OpenMetrics 1.0 text exposition", content_type = "application/openmetrics-text")))]
-async fn metrics(State(hub): Hs) -> Result<Response, ApiError> {
-    let text = crate::metrics::render(&hub)
-        .map_err(|_| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "metrics encoding failed"))?;
-    Ok((
-        [(
-            header::CONTENT_TYPE,
-            "application/openmetrics-text; version=1.0.0; charset=utf-8",
-        )],
-        text,
-    )
-        .into_response())
+async fn metrics(State(st): Hs) -> Response {
+    runtime::metrics::response(&crate::metrics::registry(&st.hub, &st.io))
 }
 
 /// Run status: spec, round, rounds/s, state, averaged reward, agents alive.
 #[utoipa::path(get, path = "/api/v1/run", responses((status = 200, body = RunStatus)))]
-async fn get_run(State(hub): Hs) -> Json<RunStatus> {
-    Json(hub.run_status())
+async fn get_run(State(st): Hs) -> Json<RunStatus> {
+    Json(st.hub.run_status())
 }
 
 /// One row per agent, from its telemetry and the last state poll.
 #[utoipa::path(get, path = "/api/v1/agents", responses((status = 200, body = Vec<AgentRow>)))]
-async fn get_agents(State(hub): Hs) -> Json<Vec<AgentRow>> {
-    Json(hub.agents())
+async fn get_agents(State(st): Hs) -> Json<Vec<AgentRow>> {
+    Json(st.hub.agents())
 }
 
-/// The full state of one agent, fetched live from its `state/<id>` queryable.
+/// The full state of one agent, from its `state/<id>` queryable.
+///
+/// REST load does not reach the agents: a state at most 250 ms old (the poll's, or an
+/// earlier request's) is served without asking the agent again, concurrent requests for
+/// one agent share one query, and at most 4 queries are in flight at once. `Age`
+/// (seconds) and `x-netmarl-age-ms` say how long ago the agent answered.
 #[utoipa::path(
     get,
     path = "/api/v1/agents/{id}",
     params(("id" = String, Path, description = "Agent id, 0..N-1")),
     responses(
-        (status = 200, body = AgentView),
+        (status = 200, body = AgentView, headers(
+            ("Age" = u64, description = "Whole seconds since the agent answered"),
+            ("x-netmarl-age-ms" = u64, description = "Milliseconds since the agent answered (at most 250)")
+        )),
         (status = 404, body = ErrorBody, description = "No such agent in this run"),
         (status = 503, body = ErrorBody, description = "The agent did not answer in time")
     )
 )]
-async fn get_agent(State(hub): Hs, Path(id): Path<String>) -> Result<Json<AgentView>, ApiError> {
-    let n = hub.n();
+async fn get_agent(State(st): Hs, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let n = st.hub.n();
     let i = id.parse::<usize>().ok().filter(|i| *i < n).ok_or_else(|| {
         ApiError::new(
             StatusCode::NOT_FOUND,
             format!("no agent {id:?} in this run (ids 0..{})", n - 1),
         )
     })?;
-    let Some(session) = &hub.session else {
-        return Err(ApiError::new(
-            StatusCode::SERVICE_UNAVAILABLE,
-            "this dashboard has no zenoh session",
-        ));
-    };
-    let unavailable = |why: String| ApiError::new(StatusCode::SERVICE_UNAVAILABLE, why);
-    let replies = session
-        .get(hub.keys.state(i))
-        .timeout(hub.state_timeout)
-        .await
-        .map_err(|e| unavailable(format!("query failed: {e}")))?;
-    while let Ok(reply) = replies.recv_async().await {
-        if let Ok(sample) = reply.result()
-            && let Ok(view) = serde_json::from_slice::<AgentView>(&sample.payload().to_bytes())
-            && view.id == i
-        {
-            hub.on_poll(vec![view.clone()]);
-            return Ok(Json(view));
-        }
-    }
-    Err(unavailable(format!(
-        "agent {i} did not answer within {:?}",
-        hub.state_timeout
-    )))
+    let served = st.io.states.get(&st.hub, i).await?;
+    let mut r = Json(&*served.view).into_response();
+    let h = r.headers_mut();
+    h.insert(header::AGE, HeaderValue::from(served.age.as_secs()));
+    let ms = u64::try_from(served.age.as_millis()).unwrap_or(u64::MAX);
+    h.insert(AGE_MS, HeaderValue::from(ms));
+    Ok(r)
 }
 
 /// The communication graph: edges as used last round and the intended graph.
 #[utoipa::path(get, path = "/api/v1/topology", responses((status = 200, body = TopologyView)))]
-async fn get_topology(State(hub): Hs) -> Json<TopologyView> {
-    Json(hub.topology())
+async fn get_topology(State(st): Hs) -> Json<TopologyView> {
+    Json(st.hub.topology())
 }
 
 /// Query of `GET /api/v1/history`.
@@ -275,32 +338,10 @@ pub struct HistoryResponse {
     )
 )]
 async fn get_history(
-    State(hub): Hs,
+    State(st): Hs,
     Query(q): Query<HistoryQuery>,
 ) -> Result<Json<HistoryResponse>, ApiError> {
-    let catalogue = series_catalogue(&hub.tracked());
-    let wanted: Vec<(String, &'static str)> = match &q.series {
-        None => catalogue.clone(),
-        Some(list) => {
-            let mut out = Vec::new();
-            for name in list.split(',').map(str::trim).filter(|s| !s.is_empty()) {
-                let matched: Vec<_> = catalogue
-                    .iter()
-                    .filter(|(c, _)| c == name || (name == "q" && c.starts_with("q/")))
-                    .cloned()
-                    .collect();
-                if matched.is_empty() {
-                    let names: Vec<&str> = catalogue.iter().map(|(c, _)| c.as_str()).collect();
-                    return Err(ApiError::new(
-                        StatusCode::BAD_REQUEST,
-                        format!("unknown series {name:?}; known: q, {}", names.join(", ")),
-                    ));
-                }
-                out.extend(matched);
-            }
-            out
-        }
-    };
+    let wanted = wanted_series(&series_catalogue(&st.hub.tracked()), q.series.as_deref())?;
     if let (Some(a), Some(b)) = (q.from, q.to)
         && a > b
     {
@@ -310,45 +351,82 @@ async fn get_history(
         ));
     }
     let points = q.points.unwrap_or(400).clamp(1, MAX_POINTS);
-    let hub2 = hub.clone();
+    let io = st.io.clone();
     let series = tokio::task::spawn_blocking(move || {
-        let Some(db) = &hub2.history else {
+        let Some(db) = &io.history else {
             return Err(ApiError::new(
                 StatusCode::SERVICE_UNAVAILABLE,
                 "this dashboard keeps no history (started without a database)",
             ));
         };
-        let db_err =
-            |e: crate::db::DbError| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string());
-        let mut out = Vec::new();
-        for (name, unit) in wanted {
-            let span = db.span(&name).map_err(db_err)?;
-            let rows = match span {
-                Some((lo, hi)) => db
-                    .query(&name, q.from.unwrap_or(lo), q.to.unwrap_or(hi), points)
-                    .map_err(db_err)?,
-                None => Vec::new(),
-            };
-            out.push(SeriesData {
-                stored: db.count(&name).map_err(db_err)?,
-                name,
-                unit: unit.to_owned(),
-                points: rows.into_iter().map(|(r, v)| [r as f64, v]).collect(),
-            });
-        }
-        Ok(out)
+        wanted
+            .into_iter()
+            .map(|(name, unit)| read_series(db, name, unit, q.from, q.to, points))
+            .collect::<Result<Vec<_>, _>>()
     })
     .await
     .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))??;
     Ok(Json(HistoryResponse {
-        run: hub.spec.run.clone(),
+        run: st.hub.spec.run.clone(),
         points,
         series,
     }))
 }
 
-fn authorize(hub: &Hub, headers: &HeaderMap) -> Result<(), ApiError> {
-    let Some(token) = &hub.token else {
+/// The series of `catalogue` a comma-separated `list` names (none: all; `q`: every `q/<i>`).
+fn wanted_series(
+    catalogue: &[(String, &'static str)],
+    list: Option<&str>,
+) -> Result<Vec<(String, &'static str)>, ApiError> {
+    let Some(list) = list else {
+        return Ok(catalogue.to_vec());
+    };
+    let mut out = Vec::new();
+    for name in list.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+        let matched: Vec<_> = catalogue
+            .iter()
+            .filter(|(c, _)| c == name || (name == "q" && c.starts_with("q/")))
+            .cloned()
+            .collect();
+        if matched.is_empty() {
+            let names: Vec<&str> = catalogue.iter().map(|(c, _)| c.as_str()).collect();
+            return Err(ApiError::new(
+                StatusCode::BAD_REQUEST,
+                format!("unknown series {name:?}; known: q, {}", names.join(", ")),
+            ));
+        }
+        out.extend(matched);
+    }
+    Ok(out)
+}
+
+/// One series between `from` and `to` (default: what is stored), at most `points` points.
+fn read_series(
+    db: &History,
+    name: String,
+    unit: &str,
+    from: Option<u64>,
+    to: Option<u64>,
+    points: u64,
+) -> Result<SeriesData, ApiError> {
+    let db_err =
+        |e: crate::db::DbError| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string());
+    let rows = match db.span(&name).map_err(db_err)? {
+        Some((lo, hi)) => db
+            .query(&name, from.unwrap_or(lo), to.unwrap_or(hi), points)
+            .map_err(db_err)?,
+        None => Vec::new(),
+    };
+    Ok(SeriesData {
+        stored: db.count(&name).map_err(db_err)?,
+        name,
+        unit: unit.to_owned(),
+        points: rows.into_iter().map(|(r, v)| [r as f64, v]).collect(),
+    })
+}
+
+fn authorize(io: &Io, headers: &HeaderMap) -> Result<(), ApiError> {
+    let Some(token) = &io.token else {
         return Err(ApiError::new(
             StatusCode::UNAUTHORIZED,
             "this dashboard has no token configured (NETMARL_DASHBOARD_TOKEN or --token-file): mutations are disabled",
@@ -372,47 +450,15 @@ fn authorize(hub: &Hub, headers: &HeaderMap) -> Result<(), ApiError> {
     }
 }
 
-async fn control(hub: &Hub, command: Command) -> Result<Json<ControlReply>, ApiError> {
-    let Some(session) = &hub.session else {
-        return Err(ApiError::new(
-            StatusCode::SERVICE_UNAVAILABLE,
-            "this dashboard has no zenoh session",
-        ));
-    };
-    let unavailable = |why: String| ApiError::new(StatusCode::SERVICE_UNAVAILABLE, why);
-    let replies = session
-        .get(hub.keys.control())
-        .payload(protocol::encode(&ControlRequest {
-            v: PROTOCOL_VERSION,
-            command,
-        }))
-        .timeout(hub.state_timeout)
-        .await
-        .map_err(|e| unavailable(format!("query failed: {e}")))?;
-    while let Ok(reply) = replies.recv_async().await {
-        match reply.result() {
-            Ok(sample) => {
-                if let Ok(r) = serde_json::from_slice::<ControlReply>(&sample.payload().to_bytes())
-                {
-                    tracing::info!(?command, paused = r.paused, round = r.round, "control");
-                    return Ok(Json(r));
-                }
-            }
-            Err(e) => {
-                return Err(ApiError::new(
-                    StatusCode::BAD_GATEWAY,
-                    format!(
-                        "the plant refused: {}",
-                        String::from_utf8_lossy(&e.payload().to_bytes())
-                    ),
-                ));
-            }
-        }
-    }
-    Err(unavailable(format!(
-        "the plant did not answer within {:?}",
-        hub.state_timeout
-    )))
+async fn control(
+    st: &AppState,
+    headers: &HeaderMap,
+    command: Command,
+) -> Result<Json<ControlReply>, ApiError> {
+    authorize(&st.io, headers)?;
+    let r = st.io.peers.control(command).await?;
+    tracing::info!(?command, paused = r.paused, round = r.round, "control");
+    Ok(Json(r))
 }
 
 /// Pause the run before its next round (agents wait; nothing is lost).
@@ -424,12 +470,12 @@ async fn control(hub: &Hub, command: Command) -> Result<Json<ControlReply>, ApiE
         (status = 200, body = ControlReplyDoc),
         (status = 401, body = ErrorBody, description = "Missing or wrong bearer token"),
         (status = 413, description = "Request body over the limit"),
+        (status = 502, body = ErrorBody, description = "The plant refused"),
         (status = 503, body = ErrorBody, description = "The plant did not answer")
     )
 )]
-async fn pause(State(hub): Hs, headers: HeaderMap) -> Result<Json<ControlReply>, ApiError> {
-    authorize(&hub, &headers)?;
-    control(&hub, Command::Pause).await
+async fn pause(State(st): Hs, headers: HeaderMap) -> Result<Json<ControlReply>, ApiError> {
+    control(&st, &headers, Command::Pause).await
 }
 
 /// Resume a paused run.
@@ -441,12 +487,12 @@ async fn pause(State(hub): Hs, headers: HeaderMap) -> Result<Json<ControlReply>,
         (status = 200, body = ControlReplyDoc),
         (status = 401, body = ErrorBody, description = "Missing or wrong bearer token"),
         (status = 413, description = "Request body over the limit"),
+        (status = 502, body = ErrorBody, description = "The plant refused"),
         (status = 503, body = ErrorBody, description = "The plant did not answer")
     )
 )]
-async fn resume(State(hub): Hs, headers: HeaderMap) -> Result<Json<ControlReply>, ApiError> {
-    authorize(&hub, &headers)?;
-    control(&hub, Command::Resume).await
+async fn resume(State(st): Hs, headers: HeaderMap) -> Result<Json<ControlReply>, ApiError> {
+    control(&st, &headers, Command::Resume).await
 }
 
 /// The plant's answer to a control request (documentation of [`ControlReply`]).

@@ -1,6 +1,9 @@
 //! The dashboard's live picture of a run, fed by the zenoh callbacks (telemetry, plant
-//! status, liveliness, state polls) and read by the HTTP handlers. No I/O here: tests
-//! feed it messages directly.
+//! status, liveliness, state polls and queries) and read by the HTTP handlers.
+//!
+//! **Invariant: the hub holds the picture only.** No session, no database, no token, no
+//! query machinery: those are the runtime's ([`crate::api::Io`]). Tests feed it decoded
+//! messages directly.
 
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::sync::{Arc, Mutex};
@@ -14,7 +17,7 @@ use protocol::{AgentView, PlantStatusMsg, RejectCounters, RunSpec, TelemetryMsg}
 use serde::Serialize;
 use utoipa::ToSchema;
 
-use crate::db::{History, Sample};
+use crate::db::Sample;
 
 /// Agents whose Q estimates are tracked (the paper's Fig. 1b shows 5).
 pub const TRACKED_AGENTS: usize = 5;
@@ -38,7 +41,9 @@ struct Live {
     telemetry: BTreeMap<usize, (TelemetryMsg, Instant)>,
     /// The last few telemetry messages per agent, so the graph is drawn from one round.
     recent: BTreeMap<usize, VecDeque<TelemetryMsg>>,
-    views: BTreeMap<usize, (AgentView, Instant)>,
+    /// Each agent's newest state (poll or query) and when it arrived: shared, so a
+    /// request serves it without copying the vectors.
+    views: BTreeMap<usize, (Arc<AgentView>, Instant)>,
     /// `(rms, max, round)` of the last state poll.
     network_disagreement: Option<(f64, f64, u64)>,
     telemetry_received: u64,
@@ -49,19 +54,19 @@ struct Live {
     polls: u64,
 }
 
-/// The shared state of one dashboard.
+/// The live picture of one run.
 pub struct Hub {
     /// The run's spec, from the plant.
     pub spec: RunSpec,
+    /// The model of the spec: N, the critic dimension, the topology schedule.
     pub(crate) model: Arc<Model>,
+    /// Everything the callbacks write, behind one lock held only to copy in or out.
     live: Mutex<Live>,
-    pub(crate) history: Option<History>,
-    pub(crate) token: Option<String>,
-    pub(crate) session: Option<protocol::zenoh::Session>,
-    pub(crate) keys: protocol::Keys,
-    pub(crate) state_timeout: Duration,
+    /// Peer payloads the dashboard refused, by reason.
     pub(crate) rejects: RejectCounters,
+    /// Per-agent round durations from telemetry (a histogram keeps its own atomics).
     pub(crate) round_seconds: RoundHistogram,
+    /// For the uptime.
     started: Instant,
 }
 
@@ -182,39 +187,27 @@ pub struct TopologyView {
 }
 
 impl Hub {
-    /// A hub for `spec` (no zenoh session: handlers that need one answer 503).
-    pub fn new(spec: RunSpec, history: Option<History>, token: Option<String>) -> Arc<Self> {
-        Self::build(spec, history, token, None, Duration::from_secs(1))
-            .expect("spec validated by the caller")
-    }
-
-    pub(crate) fn build(
-        spec: RunSpec,
-        history: Option<History>,
-        token: Option<String>,
-        session: Option<protocol::zenoh::Session>,
-        state_timeout: Duration,
-    ) -> Result<Arc<Self>, String> {
-        let model = Model::new(spec.config.clone()).map_err(|e| e.to_string())?;
-        let keys = protocol::Keys::new(&spec.run).map_err(|e| e.to_string())?;
+    /// The picture of the run `spec` (refused if its configuration is not a valid run).
+    pub fn new(spec: RunSpec) -> Result<Arc<Self>, marl_core::ConfigError> {
+        let model = Model::new(spec.config.clone())?;
         Ok(Arc::new(Self {
             spec,
             model,
             live: Mutex::new(Live::default()),
-            history,
-            token: token.filter(|t| !t.is_empty()),
-            session,
-            keys,
-            state_timeout,
             rejects: RejectCounters::default(),
             round_seconds: Family::new_with_constructor(round_histogram as fn() -> Histogram),
             started: Instant::now(),
         }))
     }
 
-    /// The history database, if any.
-    pub fn history(&self) -> Option<&History> {
-        self.history.as_ref()
+    /// Peer payloads refused so far, by reason.
+    pub fn rejects(&self) -> &RejectCounters {
+        &self.rejects
+    }
+
+    /// Critic dimension K of the run.
+    pub fn k(&self) -> usize {
+        self.model.k
     }
 
     /// Agents in the run.
@@ -253,8 +246,11 @@ impl Hub {
         self.live().plant = Some((msg, Instant::now()));
     }
 
-    /// Liveliness of agent `i` changed.
+    /// Liveliness of agent `i` changed (an id outside the run is ignored).
     pub fn on_agent_alive(&self, i: usize, alive: bool) {
+        if i >= self.n() {
+            return;
+        }
         let mut l = self.live();
         if alive {
             l.alive.insert(i);
@@ -268,21 +264,14 @@ impl Hub {
         self.live().plant_alive = alive;
     }
 
-    /// The answers of one state poll; computes the network disagreement over the fresh
-    /// states of live agents.
+    /// The answers of one state poll (decoded: ids, dimensions and numbers checked);
+    /// computes the network disagreement over the fresh states of live agents.
     pub fn on_poll(&self, views: Vec<AgentView>) {
         let now = Instant::now();
-        let k = self.model.k;
         let mut l = self.live();
         for v in views {
-            let sane = v.id < self.n()
-                && v.w.len() == k
-                && v.w.iter().chain(&v.theta).all(|x| x.is_finite());
-            if sane {
-                l.views.insert(v.id, (v, now));
-            } else {
-                self.rejects.count(protocol::Reject::Dimension);
-            }
+            debug_assert!(v.id < self.n() && v.w.len() == self.model.k, "decoded");
+            l.views.insert(v.id, (Arc::new(v), now));
         }
         let fresh: Vec<(DVector<f64>, u64)> = l
             .views
@@ -297,6 +286,28 @@ impl Hub {
             l.network_disagreement = Some((rms, max, round));
         }
         l.polls += 1;
+    }
+
+    /// One agent's state answered a query (decoded); it is the newest state of that agent
+    /// (a poll's network disagreement is not recomputed from one answer).
+    pub fn on_state(&self, view: AgentView) -> Arc<AgentView> {
+        debug_assert!(
+            view.id < self.n() && view.w.len() == self.model.k,
+            "decoded"
+        );
+        let view = Arc::new(view);
+        self.live()
+            .views
+            .insert(view.id, (view.clone(), Instant::now()));
+        view
+    }
+
+    /// Agent `i`'s newest state and how long ago it arrived.
+    pub fn state(&self, i: usize) -> Option<(Arc<AgentView>, Duration)> {
+        self.live()
+            .views
+            .get(&i)
+            .map(|(v, at)| (v.clone(), at.elapsed()))
     }
 
     /// `GET /run`.
@@ -383,38 +394,7 @@ impl Hub {
                     .or_else(|| r.back())
             })
             .collect();
-        let mut edges: BTreeMap<(usize, usize), (bool, bool)> = BTreeMap::new();
-        for m in picked {
-            let i = &m.agent;
-            for &j in m.neighbours.iter().chain(&m.missing) {
-                if j == *i {
-                    continue;
-                }
-                let heard = m.neighbours.contains(&j);
-                let key = ((*i).min(j), (*i).max(j));
-                let e = edges.entry(key).or_default();
-                if *i < j {
-                    e.0 |= heard;
-                } else {
-                    e.1 |= heard;
-                }
-            }
-        }
-        let edges = edges
-            .into_iter()
-            .map(|((a, b), (ab, ba))| Edge {
-                a,
-                b,
-                a_heard_b: ab,
-                b_heard_a: ba,
-                state: match (ab, ba) {
-                    (true, true) => "live",
-                    (false, false) => "cut",
-                    _ => "partial",
-                }
-                .to_owned(),
-            })
-            .collect();
+        let edges = heard_edges(&picked);
         let mixed_round = common.map(|c| c.saturating_sub(1));
         let intended = mixed_round
             .map(|r| {
@@ -491,10 +471,47 @@ impl Hub {
     }
 }
 
+/// The edges the agents of `picked` report (each edge once, lower id first), with what
+/// was heard on each.
+fn heard_edges(picked: &[&TelemetryMsg]) -> Vec<Edge> {
+    let mut edges: BTreeMap<(usize, usize), (bool, bool)> = BTreeMap::new();
+    for m in picked {
+        let i = &m.agent;
+        for &j in m.neighbours.iter().chain(&m.missing) {
+            if j == *i {
+                continue;
+            }
+            let heard = m.neighbours.contains(&j);
+            let key = ((*i).min(j), (*i).max(j));
+            let e = edges.entry(key).or_default();
+            if *i < j {
+                e.0 |= heard;
+            } else {
+                e.1 |= heard;
+            }
+        }
+    }
+    edges
+        .into_iter()
+        .map(|((a, b), (ab, ba))| Edge {
+            a,
+            b,
+            a_heard_b: ab,
+            b_heard_a: ba,
+            state: match (ab, ba) {
+                (true, true) => "live",
+                (false, false) => "cut",
+                _ => "partial",
+            }
+            .to_owned(),
+        })
+        .collect()
+}
+
 /// What `/metrics` renders, copied out of the lock.
 pub(crate) struct MetricsSnapshot {
     pub telemetry: Vec<TelemetryMsg>,
-    pub views: Vec<AgentView>,
+    pub views: Vec<Arc<AgentView>>,
     pub alive: BTreeSet<usize>,
     pub telemetry_received: u64,
     pub network_disagreement: Option<(f64, f64, u64)>,

@@ -4,8 +4,17 @@
 //! disagreement), records learning curves in SQLite, and serves REST JSON under
 //! `/api/v1`, Prometheus text at `/metrics`, an OpenAPI document and a live page at `/`.
 //!
-//! [`router`] builds the HTTP surface from a [`Hub`] without any server or network, so
-//! tests call it directly.
+//! [`router`] builds the HTTP surface from an [`AppState`]: the picture ([`Hub`], no I/O)
+//! and the I/O handles ([`Io`]: history, token, the run's [`peers::Peers`] and the
+//! single-flight state queries of [`states`]), so tests serve it on a hand-fed hub and a
+//! fake peer, without any server or network.
+//!
+//! [`run`] is setup, serve until shutdown, then ordered teardown: the HTTP server drains,
+//! the poll and sampler stop, a last history sample is written, the subscribers are
+//! undeclared, and the session closes.
+
+// Long functions hide logic (clippy.toml sets the threshold at 80 lines).
+#![warn(clippy::too_many_lines)]
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -13,16 +22,21 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
-use protocol::{AgentView, Keys, NetOptions, wire};
+use protocol::{Keys, NetOptions, RunSpec};
+use runtime::RuntimeError;
+use runtime::session::SessionHandle;
 use thiserror::Error;
-use tracing::{info, warn};
+use tracing::info;
 
 pub mod api;
 pub mod db;
 pub mod hub;
 mod metrics;
+pub mod peers;
+pub mod states;
+mod tasks;
 
-pub use api::router;
+pub use api::{AppState, Io, router};
 pub use hub::Hub;
 
 /// How to run the dashboard.
@@ -36,6 +50,8 @@ pub struct DashboardOptions {
     pub http: SocketAddr,
     /// History database file (none: no history).
     pub db: Option<PathBuf>,
+    /// Discard the dashboard's history of another run instead of refusing it.
+    pub fresh: bool,
     /// Rows kept per history series.
     pub retention: u64,
     /// Bearer token of the mutating endpoints (none: they answer 401).
@@ -61,6 +77,7 @@ impl DashboardOptions {
             net: NetOptions::default(),
             http,
             db: None,
+            fresh: false,
             retention: 100_000,
             token: None,
             spec_timeout: Duration::from_secs(60),
@@ -75,45 +92,25 @@ impl DashboardOptions {
 /// Why the dashboard stopped with an error.
 #[derive(Debug, Error)]
 pub enum DashboardError {
-    /// Zenoh refused something.
-    #[error("zenoh: {0}")]
-    Zenoh(String),
-    /// Bad network configuration.
+    /// The runtime: zenoh, a port in use, the data directory, the HTTP server.
     #[error(transparent)]
-    Net(#[from] protocol::net::NetError),
+    Runtime(#[from] RuntimeError),
     /// Bad run id.
     #[error(transparent)]
     RunId(#[from] protocol::keys::BadRunId),
-    /// No run spec.
+    /// No run spec, or a refused one.
     #[error(transparent)]
     Spec(#[from] protocol::SpecError),
-    /// The spec is not a valid run.
+    /// The spec is not a valid run (protocol's decode path checks this first).
     #[error("run spec: {0}")]
-    BadSpec(String),
+    BadSpec(#[from] marl_core::ConfigError),
     /// The history database.
     #[error(transparent)]
     Db(#[from] db::DbError),
-    /// The history database's directory could not be created.
-    #[error("cannot create {}: {source}", dir.display())]
-    DataDir {
-        /// The directory.
-        dir: PathBuf,
-        /// The error.
-        source: std::io::Error,
-    },
-    /// HTTP bind failed.
-    #[error("http {addr}: {source}")]
-    Http {
-        /// The address.
-        addr: SocketAddr,
-        /// The error.
-        source: std::io::Error,
-    },
 }
 
-fn zerr(e: impl std::fmt::Display) -> DashboardError {
-    DashboardError::Zenoh(e.to_string())
-}
+/// The role name of the dashboard's files in a data directory.
+pub const ROLE: &str = "dashboard";
 
 /// Runs the dashboard until `shutdown` resolves.
 pub async fn run(
@@ -124,222 +121,75 @@ pub async fn run(
     // Bind first: a port in use is reported before anything else happens.
     let listener = tokio::net::TcpListener::bind(opts.http)
         .await
-        .map_err(|source| DashboardError::Http {
+        .map_err(|source| RuntimeError::Http {
             addr: opts.http,
             source,
         })?;
-    let (session, owned) = match &opts.shared_session {
-        Some(s) => (s.clone(), false),
-        None => (
-            protocol::zenoh::open(protocol::zenoh_config(&opts.net)?)
-                .await
-                .map_err(zerr)?,
-            true,
-        ),
-    };
-    info!(run = %opts.run, "dashboard waiting for the plant's run spec");
-    let mut shutdown = Box::pin(shutdown);
-    let spec = tokio::select! {
-        s = protocol::fetch_spec(&session, &keys, opts.spec_timeout) => s?,
-        () = &mut shutdown => {
-            if owned {
-                session.close().await.map_err(zerr)?;
-            }
-            return Ok(());
-        }
-    };
-    let history = match &opts.db {
-        Some(path) => {
-            if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-                std::fs::create_dir_all(dir).map_err(|source| DashboardError::DataDir {
-                    dir: dir.to_owned(),
-                    source,
-                })?;
-            }
-            Some(db::History::open(path, &opts.run, opts.retention)?)
-        }
-        None => None,
-    };
-    let hub = Hub::build(
-        spec,
-        history,
-        opts.token.clone(),
-        Some(session.clone()),
-        opts.state_timeout,
-    )
-    .map_err(DashboardError::BadSpec)?;
-    let n = hub.n();
-    let _subs = subscribe(&session, &keys, &hub, n).await?;
-    let poller = tokio::spawn(poll_states(hub.clone(), opts.poll_every));
-    let sampler = tokio::spawn(sample_history(hub.clone(), opts.sample_every));
-    let app = router(hub.clone());
-    info!(
-        "dashboard on http://{} (run `{}`, N = {n})",
-        opts.http, opts.run
-    );
-    let served = axum::serve(listener, app)
-        .with_graceful_shutdown(shutdown)
-        .await;
-    poller.abort();
-    sampler.abort();
-    // One last sample so the newest curve point is on disk.
-    write_samples(&hub).await;
-    if owned {
-        session.close().await.map_err(zerr)?;
-    }
-    served.map_err(|source| DashboardError::Http {
-        addr: opts.http,
-        source,
-    })?;
+    let session = SessionHandle::open(&opts.net, opts.shared_session.as_ref()).await?;
+    let served = serve(&opts, &keys, session.session(), listener, shutdown).await;
+    // Closed on every path, after serve undeclared what it declared.
+    let closed = session.close().await;
+    served?;
+    closed?;
     info!("dashboard stopped");
     Ok(())
 }
 
-/// The dashboard's subscriptions; dropping them undeclares.
-struct Subscriptions {
-    _handles: Vec<protocol::zenoh::pubsub::Subscriber<()>>,
-}
-
-async fn subscribe(
-    session: &protocol::zenoh::Session,
+/// Waits for the spec, serves until `shutdown`, then tears down in order.
+async fn serve(
+    opts: &DashboardOptions,
     keys: &Keys,
-    hub: &Arc<Hub>,
-    n: usize,
-) -> Result<Subscriptions, DashboardError> {
-    let mut handles = Vec::new();
-    let (h, k) = (hub.clone(), keys.clone());
-    handles.push(
-        session
-            .declare_subscriber(keys.telemetries())
-            .callback(move |sample| {
-                let Some(i) = k.parse_agent("telemetry", sample.key_expr().as_str()) else {
-                    h.rejects.count(protocol::Reject::Sender);
-                    return;
-                };
-                match wire::decode_telemetry(&sample.payload().to_bytes(), i, n) {
-                    Ok(m) => h.on_telemetry(m),
-                    Err(r) => {
-                        h.rejects.count(r);
-                    }
-                }
-            })
-            .await
-            .map_err(zerr)?,
-    );
-    let h = hub.clone();
-    handles.push(
-        session
-            .declare_subscriber(keys.plant_status())
-            .callback(move |sample| {
-                match wire::decode_plant_status(&sample.payload().to_bytes(), n) {
-                    Ok(m) => h.on_plant_status(m),
-                    Err(r) => {
-                        h.rejects.count(r);
-                    }
-                }
-            })
-            .await
-            .map_err(zerr)?,
-    );
-    let (h, k) = (hub.clone(), keys.clone());
-    handles.push(
-        session
-            .liveliness()
-            .declare_subscriber(keys.alive_agents())
-            .history(true)
-            .callback(move |sample| {
-                if let Some(i) = k
-                    .parse_agent("alive/agent", sample.key_expr().as_str())
-                    .filter(|i| *i < n)
-                {
-                    h.on_agent_alive(i, sample.kind() == protocol::zenoh::sample::SampleKind::Put);
-                }
-            })
-            .await
-            .map_err(zerr)?,
-    );
-    let h = hub.clone();
-    handles.push(
-        session
-            .liveliness()
-            .declare_subscriber(keys.alive_plant())
-            .history(true)
-            .callback(move |sample| {
-                h.on_plant_alive(sample.kind() == protocol::zenoh::sample::SampleKind::Put);
-            })
-            .await
-            .map_err(zerr)?,
-    );
-    Ok(Subscriptions { _handles: handles })
-}
-
-/// Every `every`, asks every agent's state queryable at once and hands the answers over.
-async fn poll_states(hub: Arc<Hub>, every: Duration) {
-    let Some(session) = hub.session.clone() else {
-        return;
+    session: &protocol::zenoh::Session,
+    listener: tokio::net::TcpListener,
+    shutdown: impl Future<Output = ()>,
+) -> Result<(), DashboardError> {
+    let mut shutdown = std::pin::pin!(shutdown);
+    info!(run = %opts.run, "dashboard waiting for the plant's run spec");
+    let spec = tokio::select! {
+        s = protocol::fetch_spec(session, keys, opts.spec_timeout) => s?,
+        () = &mut shutdown => return Ok(()),
     };
-    let mut tick = tokio::time::interval(every);
-    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    loop {
-        tick.tick().await;
-        let replies = match session
-            .get(hub.keys.states())
-            .timeout(hub.state_timeout)
-            .await
-        {
-            Ok(r) => r,
-            Err(e) => {
-                warn!("state poll failed: {e}");
-                continue;
-            }
-        };
-        let mut views = Vec::new();
-        while let Ok(reply) = replies.recv_async().await {
-            if let Ok(sample) = reply.result() {
-                match serde_json::from_slice::<AgentView>(&sample.payload().to_bytes()) {
-                    Ok(v) => views.push(v),
-                    Err(_) => {
-                        hub.rejects.count(protocol::Reject::Malformed);
-                    }
-                }
-            }
-        }
-        hub.on_poll(views);
-    }
+    let history = open_history(opts, &spec)?;
+    let hub = Hub::new(spec)?;
+    let peers = Arc::new(peers::ZenohPeers::new(
+        session.clone(),
+        keys.clone(),
+        opts.state_timeout,
+        hub.clone(),
+    ));
+    let subs = peers::Subscriptions::declare(session, keys, &hub).await?;
+    let io = Arc::new(Io::new(hub.n(), peers.clone(), history, opts.token.clone()));
+    let tasks = tasks::Tasks::start(&hub, &io, peers, opts.poll_every, opts.sample_every);
+    let state = AppState {
+        hub: hub.clone(),
+        io: io.clone(),
+    };
+    let server = runtime::http::Server::serve(listener, router(state))?;
+    info!(
+        "dashboard on http://{} (run `{}`, N = {})",
+        server.local_addr(),
+        opts.run,
+        hub.n()
+    );
+    shutdown.await;
+    // No request and no task asks zenoh anything once the subscribers go.
+    server.shutdown().await;
+    tasks.stop().await;
+    // One last sample so the newest curve point is on disk.
+    tasks::write_samples(&hub, &io).await;
+    subs.undeclare().await?;
+    Ok(())
 }
 
-async fn write_samples(hub: &Arc<Hub>) {
-    let samples = hub.take_samples();
-    if samples.is_empty() || hub.history.is_none() {
-        return;
-    }
-    let h = hub.clone();
-    let written =
-        tokio::task::spawn_blocking(move || h.history.as_ref().map(|db| db.insert(&samples))).await;
-    if let Ok(Some(Err(e))) = written {
-        warn!("history write failed: {e}");
-    }
-}
-
-/// Every `every`, writes the due history samples; enforces the retention every minute.
-async fn sample_history(hub: Arc<Hub>, every: Duration) {
-    let mut tick = tokio::time::interval(every);
-    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    let mut last_retention = tokio::time::Instant::now();
-    loop {
-        tick.tick().await;
-        write_samples(&hub).await;
-        if last_retention.elapsed() >= Duration::from_secs(60) {
-            last_retention = tokio::time::Instant::now();
-            let h = hub.clone();
-            let _ = tokio::task::spawn_blocking(move || {
-                if let Some(db) = &h.history
-                    && let Err(e) = db.enforce_retention()
-                {
-                    warn!("history retention failed: {e}");
-                }
-            })
-            .await;
-        }
-    }
+/// Claims the history file for this run (see [`runtime::data_dir::claim_file`]: another
+/// run's history is refused in one line naming the directory and `--fresh`), then opens it.
+fn open_history(
+    opts: &DashboardOptions,
+    spec: &RunSpec,
+) -> Result<Option<db::History>, DashboardError> {
+    let Some(path) = &opts.db else {
+        return Ok(None);
+    };
+    runtime::data_dir::claim_file(path, ROLE, spec, opts.fresh).map_err(RuntimeError::from)?;
+    Ok(Some(db::History::open(path, &opts.run, opts.retention)?))
 }

@@ -1,13 +1,16 @@
-//! `/metrics`: Prometheus text exposition (prometheus-client), rendered per scrape from
-//! the hub. Per-agent series carry an `agent` label; units are the last name part.
+//! `/metrics`: OpenMetrics text (prometheus-client), built per scrape from the picture
+//! and the I/O counters. Per-agent series carry an `agent` label; units are the last
+//! name part.
 
-use prometheus_client::encoding::text::encode;
 use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::registry::Registry;
+use protocol::TelemetryMsg;
+use runtime::metrics::{counter, gauge_f64};
 
-use crate::hub::Hub;
+use crate::api::Io;
+use crate::hub::{Hub, MetricsSnapshot};
 
 type Labels = Vec<(String, String)>;
 type FGauge = Family<Labels, Gauge<f64, std::sync::atomic::AtomicU64>>;
@@ -17,66 +20,69 @@ fn agent(i: usize) -> Labels {
     vec![("agent".to_owned(), i.to_string())]
 }
 
-fn gauge(reg: &mut Registry, name: &str, help: &str, value: f64) {
-    let g = Gauge::<f64, std::sync::atomic::AtomicU64>::default();
-    g.set(value);
-    reg.register(name, help, g);
+/// The metrics of `hub` and `io`.
+pub fn registry(hub: &Hub, io: &Io) -> Registry {
+    let mut reg = Registry::default();
+    let snap = hub.metrics_snapshot();
+    run_gauges(&mut reg, hub, &snap);
+    telemetry_series(&mut reg, &snap.telemetry);
+    polled_series(&mut reg, &snap);
+    reg.register(
+        "netmarl_agent_round_duration_seconds",
+        "Time from observation to action, per round (from telemetry)",
+        hub.round_seconds.clone(),
+    );
+    dashboard_counters(&mut reg, hub, io, &snap);
+    reg
 }
 
-/// Renders the metrics of `hub`.
-pub fn render(hub: &Hub) -> Result<String, std::fmt::Error> {
-    let mut reg = Registry::default();
+fn run_gauges(reg: &mut Registry, hub: &Hub, snap: &MetricsSnapshot) {
     let run = hub.run_status();
-    let snap = hub.metrics_snapshot();
-    gauge(
-        &mut reg,
-        "netmarl_run_round",
-        "Next round the plant collects",
-        run.round.unwrap_or(0) as f64,
-    );
-    gauge(
-        &mut reg,
-        "netmarl_run_rounds_per_second",
-        "Rounds per second over the last 100 rounds",
-        run.rounds_per_second,
-    );
-    gauge(
-        &mut reg,
-        "netmarl_run_reward_window",
-        "Globally averaged reward, mean of the last 100 rounds",
-        run.reward.window.unwrap_or(f64::NAN),
-    );
-    gauge(
-        &mut reg,
-        "netmarl_run_reward_running",
-        "Globally averaged reward, mean since round 0",
-        run.reward.running.unwrap_or(f64::NAN),
-    );
-    gauge(
-        &mut reg,
-        "netmarl_run_disagreement",
-        "Network disagreement sqrt(1/N sum ||w_i - mean w||^2) at the last state poll",
-        snap.network_disagreement.map_or(f64::NAN, |d| d.0),
-    );
-    gauge(
-        &mut reg,
-        "netmarl_run_agents_alive",
-        "Agents whose liveliness token the dashboard sees",
-        run.agents_alive as f64,
-    );
-    gauge(
-        &mut reg,
-        "netmarl_run_agents_expected",
-        "Agents in the run",
-        run.agents_expected as f64,
-    );
-    gauge(
-        &mut reg,
-        "netmarl_run_paused",
-        "1 while the run is paused",
-        f64::from(u8::from(run.paused)),
-    );
-
+    let gauges = [
+        (
+            "netmarl_run_round",
+            "Next round the plant collects",
+            run.round.unwrap_or(0) as f64,
+        ),
+        (
+            "netmarl_run_rounds_per_second",
+            "Rounds per second over the last 100 rounds",
+            run.rounds_per_second,
+        ),
+        (
+            "netmarl_run_reward_window",
+            "Globally averaged reward, mean of the last 100 rounds",
+            run.reward.window.unwrap_or(f64::NAN),
+        ),
+        (
+            "netmarl_run_reward_running",
+            "Globally averaged reward, mean since round 0",
+            run.reward.running.unwrap_or(f64::NAN),
+        ),
+        (
+            "netmarl_run_disagreement",
+            "Network disagreement sqrt(1/N sum ||w_i - mean w||^2) at the last state poll",
+            snap.network_disagreement.map_or(f64::NAN, |d| d.0),
+        ),
+        (
+            "netmarl_run_agents_alive",
+            "Agents whose liveliness token the dashboard sees",
+            run.agents_alive as f64,
+        ),
+        (
+            "netmarl_run_agents_expected",
+            "Agents in the run",
+            run.agents_expected as f64,
+        ),
+        (
+            "netmarl_run_paused",
+            "1 while the run is paused",
+            f64::from(u8::from(run.paused)),
+        ),
+    ];
+    for (name, help, value) in gauges {
+        gauge_f64(reg, name, help, value);
+    }
     let alive = FGauge::default();
     for i in 0..hub.n() {
         alive
@@ -88,122 +94,149 @@ pub fn render(hub: &Hub) -> Result<String, std::fmt::Error> {
         "1 while the agent's liveliness token is seen",
         alive,
     );
-    let round = FGauge::default();
-    let degree = FGauge::default();
-    let heard = FGauge::default();
-    let disagreement = FGauge::default();
-    let mu = FGauge::default();
-    let q = FGauge::default();
-    let steps = FCounter::default();
-    for t in &snap.telemetry {
-        let l = agent(t.agent);
-        round.get_or_create(&l).set(t.round as f64);
-        degree.get_or_create(&l).set(t.degree as f64);
-        heard.get_or_create(&l).set(t.neighbours.len() as f64);
-        disagreement.get_or_create(&l).set(t.disagreement);
-        mu.get_or_create(&l).set(t.mu);
-        q.get_or_create(&l).set(t.q_probe);
-        steps.get_or_create(&l).inc_by(t.steps);
-    }
-    reg.register(
-        "netmarl_agent_round",
-        "Last round whose action the agent sent",
-        round,
-    );
-    reg.register("netmarl_agent_degree", "Intended degree last round", degree);
-    reg.register(
-        "netmarl_agent_neighbours_heard",
-        "Neighbours heard and mixed last round, |N_i(t)|",
-        heard,
-    );
-    reg.register(
-        "netmarl_agent_disagreement",
-        "Distance of the critic to its neighbourhood mean before the last mix",
-        disagreement,
-    );
-    reg.register("netmarl_agent_mu", "Average-reward estimate", mu);
-    reg.register(
-        "netmarl_agent_q_probe",
-        "Q(s*, a*) of the agent's critic",
-        q,
-    );
-    reg.register("netmarl_agent_learning_steps", "Learning steps done", steps);
+}
 
-    let rounds = FCounter::default();
-    let sent = FCounter::default();
-    let received = FCounter::default();
+/// A family per field of the agents' telemetry.
+fn telemetry_series(reg: &mut Registry, telemetry: &[TelemetryMsg]) {
+    type Field = fn(&TelemetryMsg) -> f64;
+    let gauges: [(&str, &str, Field); 6] = [
+        (
+            "netmarl_agent_round",
+            "Last round whose action the agent sent",
+            |t| t.round as f64,
+        ),
+        ("netmarl_agent_degree", "Intended degree last round", |t| {
+            t.degree as f64
+        }),
+        (
+            "netmarl_agent_neighbours_heard",
+            "Neighbours heard and mixed last round, |N_i(t)|",
+            |t| t.neighbours.len() as f64,
+        ),
+        (
+            "netmarl_agent_disagreement",
+            "Distance of the critic to its neighbourhood mean before the last mix",
+            |t| t.disagreement,
+        ),
+        ("netmarl_agent_mu", "Average-reward estimate", |t| t.mu),
+        (
+            "netmarl_agent_q_probe",
+            "Q(s*, a*) of the agent's critic",
+            |t| t.q_probe,
+        ),
+    ];
+    for (name, help, value) in gauges {
+        let family = FGauge::default();
+        for t in telemetry {
+            family.get_or_create(&agent(t.agent)).set(value(t));
+        }
+        reg.register(name, help, family);
+    }
+    let steps = FCounter::default();
+    for t in telemetry {
+        steps.get_or_create(&agent(t.agent)).inc_by(t.steps);
+    }
+    reg.register("netmarl_agent_learning_steps", "Learning steps done", steps);
+}
+
+/// The counters of the agents' last polled states.
+fn polled_series(reg: &mut Registry, snap: &MetricsSnapshot) {
+    type Field = fn(&protocol::Counters) -> u64;
+    let counters: [(&str, &str, Field); 4] = [
+        (
+            "netmarl_agent_rounds",
+            "Rounds the agent completed since its process started (last state poll)",
+            |c| c.rounds,
+        ),
+        (
+            "netmarl_agent_gossip_sent_messages",
+            "Gossip messages sent (last state poll)",
+            |c| c.gossip_sent,
+        ),
+        (
+            "netmarl_agent_gossip_received_messages",
+            "Gossip messages accepted (last state poll)",
+            |c| c.gossip_received,
+        ),
+        (
+            "netmarl_agent_gossip_timeouts",
+            "Rounds whose gossip wait hit the deadline (last state poll)",
+            |c| c.gossip_timeouts,
+        ),
+    ];
+    for (name, help, value) in counters {
+        let family = FCounter::default();
+        for v in &snap.views {
+            family
+                .get_or_create(&agent(v.id))
+                .inc_by(value(&v.counters));
+        }
+        reg.register(name, help, family);
+    }
     let rejected = FCounter::default();
-    let timeouts = FCounter::default();
     for v in &snap.views {
-        let l = agent(v.id);
-        rounds.get_or_create(&l).inc_by(v.counters.rounds);
-        sent.get_or_create(&l).inc_by(v.counters.gossip_sent);
-        received
-            .get_or_create(&l)
-            .inc_by(v.counters.gossip_received);
-        timeouts
-            .get_or_create(&l)
-            .inc_by(v.counters.gossip_timeouts);
         for reason in protocol::Reject::ALL {
-            let c = v
-                .counters
-                .rejected
-                .get(reason.as_str())
-                .copied()
-                .unwrap_or(0);
-            let mut lr = l.clone();
-            lr.push(("reason".to_owned(), reason.as_str().to_owned()));
-            rejected.get_or_create(&lr).inc_by(c);
+            let c = v.counters.rejected.get(reason.as_str()).copied();
+            let mut labels = agent(v.id);
+            labels.push(("reason".to_owned(), reason.as_str().to_owned()));
+            rejected.get_or_create(&labels).inc_by(c.unwrap_or(0));
         }
     }
-    reg.register(
-        "netmarl_agent_rounds",
-        "Rounds the agent completed since its process started (last state poll)",
-        rounds,
-    );
-    reg.register(
-        "netmarl_agent_gossip_sent_messages",
-        "Gossip messages sent (last state poll)",
-        sent,
-    );
-    reg.register(
-        "netmarl_agent_gossip_received_messages",
-        "Gossip messages accepted (last state poll)",
-        received,
-    );
-    reg.register(
-        "netmarl_agent_gossip_timeouts",
-        "Rounds whose gossip wait hit the deadline (last state poll)",
-        timeouts,
-    );
     reg.register(
         "netmarl_agent_rejected_messages",
         "Messages the agent rejected, by reason (last state poll)",
         rejected,
     );
-    reg.register(
-        "netmarl_agent_round_duration_seconds",
-        "Time from observation to action, per round (from telemetry)",
-        hub.round_seconds.clone(),
-    );
-    let tel = Counter::<u64>::default();
-    tel.inc_by(snap.telemetry_received);
-    reg.register(
+}
+
+/// What the dashboard itself accepted, refused and asked.
+fn dashboard_counters(reg: &mut Registry, hub: &Hub, io: &Io, snap: &MetricsSnapshot) {
+    counter(
+        reg,
         "netmarl_dashboard_telemetry_messages",
         "Telemetry messages the dashboard accepted",
-        tel,
+        snap.telemetry_received,
     );
-    let drej = FCounter::default();
+    let rejected = FCounter::default();
     for (reason, c) in hub.rejects.snapshot() {
-        drej.get_or_create(&vec![("reason".to_owned(), reason.to_owned())])
+        rejected
+            .get_or_create(&vec![("reason".to_owned(), reason.to_owned())])
             .inc_by(c);
     }
     reg.register(
         "netmarl_dashboard_rejected_messages",
-        "Messages the dashboard rejected, by reason",
-        drej,
+        "Peer payloads the dashboard rejected, by reason",
+        rejected,
     );
-    let mut out = String::new();
-    encode(&mut out, &reg)?;
-    Ok(out)
+    let q = io.states().totals();
+    let state_counters = [
+        (
+            "netmarl_dashboard_state_requests",
+            "GET /api/v1/agents/{id} requests for a known agent",
+            q.requests,
+        ),
+        (
+            "netmarl_dashboard_state_requests_from_picture",
+            "State requests served from the picture (a state young enough)",
+            q.from_picture,
+        ),
+        (
+            "netmarl_dashboard_state_requests_joined",
+            "State requests that waited for a query in flight for the same agent",
+            q.joined,
+        ),
+        (
+            "netmarl_dashboard_state_queries",
+            "State queries the dashboard sent to agents on behalf of requests",
+            q.queries,
+        ),
+        (
+            "netmarl_dashboard_state_query_failures",
+            "State queries that got no usable answer",
+            q.failed,
+        ),
+    ];
+    for (name, help, value) in state_counters {
+        counter(reg, name, help, value);
+    }
 }

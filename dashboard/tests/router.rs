@@ -1,14 +1,23 @@
-//! The router without a server or a network: a hub fed messages by hand, requests sent
-//! with `tower::ServiceExt::oneshot`.
+//! The router without a server or a network: a hub fed messages by hand, a fake peer
+//! that counts and holds its queries, requests sent with `tower::ServiceExt::oneshot`.
+//! Every wait is under a timeout; nothing sleeps.
 
 use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Duration;
 
 use axum::body::Body;
 use axum::http::{Request, StatusCode, header};
 use dashboard::db::History;
-use dashboard::{Hub, router};
+use dashboard::peers::{Offline, PeerError, PeerFuture, Peers};
+use dashboard::states::{MAX_INFLIGHT_QUERIES, MAX_STATE_AGE};
+use dashboard::{AppState, Hub, Io, router};
 use marl_core::RunConfig;
-use protocol::{PROTOCOL_VERSION, PlantStatusMsg, RunSpec, TelemetryMsg, Timing};
+use protocol::{
+    AgentView, Command, ControlReply, PROTOCOL_VERSION, PlantStatusMsg, RunSpec, TelemetryMsg,
+    Timing,
+};
+use tokio::sync::Semaphore;
 use tower::ServiceExt;
 
 const N: usize = 5;
@@ -59,8 +68,8 @@ fn status(round: u64) -> PlantStatusMsg {
     }
 }
 
-fn hub(history: Option<History>) -> Arc<Hub> {
-    let hub = Hub::new(spec(), history, Some(TOKEN.into()));
+fn fed_hub() -> Arc<Hub> {
+    let hub = Hub::new(spec()).unwrap();
     for i in 0..N {
         hub.on_agent_alive(i, true);
         hub.on_telemetry(telemetry(i, 11));
@@ -69,13 +78,25 @@ fn hub(history: Option<History>) -> Arc<Hub> {
     hub
 }
 
-async fn call(hub: &Arc<Hub>, req: Request<Body>) -> (StatusCode, String) {
-    let resp = router(hub.clone()).oneshot(req).await.unwrap();
-    let status = resp.status();
+/// A fed hub with a token, no network, and `history`.
+fn hub(history: Option<History>) -> AppState {
+    let hub = fed_hub();
+    let io = Io::new(N, Arc::new(Offline), history, Some(TOKEN.into()));
+    AppState::new(hub, io)
+}
+
+async fn respond(st: &AppState, req: Request<Body>) -> (StatusCode, header::HeaderMap, String) {
+    let resp = router(st.clone()).oneshot(req).await.unwrap();
+    let (status, headers) = (resp.status(), resp.headers().clone());
     let body = axum::body::to_bytes(resp.into_body(), 1 << 24)
         .await
         .unwrap();
-    (status, String::from_utf8(body.to_vec()).unwrap())
+    (status, headers, String::from_utf8(body.to_vec()).unwrap())
+}
+
+async fn call(st: &AppState, req: Request<Body>) -> (StatusCode, String) {
+    let (status, _, body) = respond(st, req).await;
+    (status, body)
 }
 
 fn get(path: &str) -> Request<Body> {
@@ -92,8 +113,9 @@ fn post(path: &str, token: Option<&str>, body: Vec<u8>) -> Request<Body> {
 
 #[tokio::test]
 async fn run_agents_and_topology_reflect_what_was_fed() {
-    let hub = hub(None);
-    let (s, body) = call(&hub, get("/api/v1/run")).await;
+    let st = hub(None);
+    let hub = &st.hub;
+    let (s, body) = call(&st, get("/api/v1/run")).await;
     assert_eq!(s, StatusCode::OK);
     let run: serde_json::Value = serde_json::from_str(&body).unwrap();
     assert_eq!(run["round"], 11);
@@ -101,14 +123,14 @@ async fn run_agents_and_topology_reflect_what_was_fed() {
     assert_eq!(run["reward"]["window"], -0.75);
     assert_eq!(run["spec"]["config"]["n"], N);
 
-    let (_, body) = call(&hub, get("/api/v1/agents")).await;
+    let (_, body) = call(&st, get("/api/v1/agents")).await;
     let rows: Vec<serde_json::Value> = serde_json::from_str(&body).unwrap();
     assert_eq!(rows.len(), N);
     assert_eq!(rows[3]["q_probe"], 4.0);
     assert_eq!(rows[3]["neighbours"], serde_json::json!([4]));
 
     // Agent i heard i+1 and missed i-1: on the ring every edge is heard one way only.
-    let (_, body) = call(&hub, get("/api/v1/topology")).await;
+    let (_, body) = call(&st, get("/api/v1/topology")).await;
     let topo: serde_json::Value = serde_json::from_str(&body).unwrap();
     let edges = topo["edges"].as_array().unwrap();
     assert_eq!(edges.len(), N);
@@ -125,13 +147,13 @@ async fn run_agents_and_topology_reflect_what_was_fed() {
         missing: vec![0],
         ..telemetry(1, 12)
     });
-    let (_, body) = call(&hub, get("/api/v1/topology")).await;
+    let (_, body) = call(&st, get("/api/v1/topology")).await;
     let topo: serde_json::Value = serde_json::from_str(&body).unwrap();
     assert_eq!(topo["round"], 10, "agents 2..4 are still at round 11");
     for i in 2..N {
         hub.on_telemetry(telemetry(i, 12));
     }
-    let (_, body) = call(&hub, get("/api/v1/topology")).await;
+    let (_, body) = call(&st, get("/api/v1/topology")).await;
     let topo: serde_json::Value = serde_json::from_str(&body).unwrap();
     let e01 = topo["edges"]
         .as_array()
@@ -147,38 +169,38 @@ async fn run_agents_and_topology_reflect_what_was_fed() {
 
 #[tokio::test]
 async fn unknown_agents_are_404_with_a_json_error_and_no_session_is_503() {
-    let hub = hub(None);
+    let st = hub(None);
     for path in ["/api/v1/agents/5", "/api/v1/agents/x", "/api/v1/agents/-1"] {
-        let (s, body) = call(&hub, get(path)).await;
+        let (s, body) = call(&st, get(path)).await;
         assert_eq!(s, StatusCode::NOT_FOUND, "{path}");
         let e: serde_json::Value = serde_json::from_str(&body).unwrap();
         assert!(e["error"].as_str().unwrap().contains("no agent"), "{body}");
     }
-    let (s, _) = call(&hub, get("/api/v1/agents/2")).await;
+    let (s, _) = call(&st, get("/api/v1/agents/2")).await;
     assert_eq!(s, StatusCode::SERVICE_UNAVAILABLE);
 }
 
 #[tokio::test]
 async fn mutations_need_the_token_and_bodies_are_capped() {
-    let hub = hub(None);
-    let (s, _) = call(&hub, post("/api/v1/run/pause", None, vec![])).await;
+    let st = hub(None);
+    let (s, _) = call(&st, post("/api/v1/run/pause", None, vec![])).await;
     assert_eq!(s, StatusCode::UNAUTHORIZED);
-    let (s, _) = call(&hub, post("/api/v1/run/pause", Some("wrong"), vec![])).await;
+    let (s, _) = call(&st, post("/api/v1/run/pause", Some("wrong"), vec![])).await;
     assert_eq!(s, StatusCode::UNAUTHORIZED);
     let almost = format!("{}x", &TOKEN[..TOKEN.len() - 1]);
-    let (s, _) = call(&hub, post("/api/v1/run/resume", Some(&almost), vec![])).await;
+    let (s, _) = call(&st, post("/api/v1/run/resume", Some(&almost), vec![])).await;
     assert_eq!(s, StatusCode::UNAUTHORIZED);
     let (s, _) = call(
-        &hub,
+        &st,
         post("/api/v1/run/pause", Some(TOKEN), vec![b'x'; 1 << 20]),
     )
     .await;
     assert_eq!(s, StatusCode::PAYLOAD_TOO_LARGE);
     // The right token gets through auth; with no zenoh session the plant is unreachable.
-    let (s, _) = call(&hub, post("/api/v1/run/pause", Some(TOKEN), vec![])).await;
+    let (s, _) = call(&st, post("/api/v1/run/pause", Some(TOKEN), vec![])).await;
     assert_eq!(s, StatusCode::SERVICE_UNAVAILABLE);
     // A dashboard without a token refuses every mutation.
-    let open = Hub::new(spec(), None, None);
+    let open = AppState::new(fed_hub(), Io::new(N, Arc::new(Offline), None, None));
     let (s, body) = call(&open, post("/api/v1/run/pause", Some(TOKEN), vec![])).await;
     assert_eq!(s, StatusCode::UNAUTHORIZED);
     assert!(body.contains("no token configured"), "{body}");
@@ -186,8 +208,8 @@ async fn mutations_need_the_token_and_bodies_are_capped() {
 
 #[tokio::test]
 async fn every_route_is_in_the_openapi_document_and_answers() {
-    let hub = hub(None);
-    let (s, body) = call(&hub, get("/api/v1/openapi.json")).await;
+    let st = hub(None);
+    let (s, body) = call(&st, get("/api/v1/openapi.json")).await;
     assert_eq!(s, StatusCode::OK);
     let doc: serde_json::Value = serde_json::from_str(&body).unwrap();
     let paths = doc["paths"].as_object().unwrap();
@@ -199,7 +221,7 @@ async fn every_route_is_in_the_openapi_document_and_answers() {
                 "post" => post(&concrete, None, vec![]),
                 m => panic!("unexpected method {m}"),
             };
-            let (s, _) = call(&hub, req).await;
+            let (s, _) = call(&st, req).await;
             assert!(
                 s != StatusCode::NOT_FOUND && s != StatusCode::METHOD_NOT_ALLOWED,
                 "{method} {path}: {s}"
@@ -227,7 +249,7 @@ async fn every_route_is_in_the_openapi_document_and_answers() {
     }
     assert!(doc["components"]["securitySchemes"]["bearer"].is_object());
     // A route that is not served is not a silent 200.
-    let (s, _) = call(&hub, get("/api/v1/nope")).await;
+    let (s, _) = call(&st, get("/api/v1/nope")).await;
     assert_eq!(s, StatusCode::NOT_FOUND);
 }
 
@@ -235,7 +257,8 @@ async fn every_route_is_in_the_openapi_document_and_answers() {
 async fn history_is_served_from_the_database_and_validated() {
     let dir = tempfile::tempdir().unwrap();
     let db = History::open(&dir.path().join("h.sqlite"), "t", 1000).unwrap();
-    let hub = hub(Some(db));
+    let st = hub(Some(db));
+    let hub = &st.hub;
     for r in 12..40 {
         hub.on_plant_status(status(r));
         for i in 0..N {
@@ -244,13 +267,9 @@ async fn history_is_served_from_the_database_and_validated() {
         let samples = hub.take_samples();
         // Nothing new without progress.
         assert!(hub.take_samples().is_empty());
-        hub.history().unwrap().insert(&samples).unwrap();
+        st.io.history().unwrap().insert(&samples).unwrap();
     }
-    let (s, body) = call(
-        &hub,
-        get("/api/v1/history?series=reward_window,q&points=10"),
-    )
-    .await;
+    let (s, body) = call(&st, get("/api/v1/history?series=reward_window,q&points=10")).await;
     assert_eq!(s, StatusCode::OK, "{body}");
     let h: serde_json::Value = serde_json::from_str(&body).unwrap();
     let series = h["series"].as_array().unwrap();
@@ -259,12 +278,12 @@ async fn history_is_served_from_the_database_and_validated() {
     assert_eq!(series[0]["stored"], 28);
     assert_eq!(series[0]["points"].as_array().unwrap().len(), 10);
     assert_eq!(series[1]["name"], "q/0");
-    let (s, body) = call(&hub, get("/api/v1/history?series=bogus")).await;
+    let (s, body) = call(&st, get("/api/v1/history?series=bogus")).await;
     assert_eq!(s, StatusCode::BAD_REQUEST);
     assert!(body.contains("unknown series"), "{body}");
-    let (s, _) = call(&hub, get("/api/v1/history?from=30&to=20")).await;
+    let (s, _) = call(&st, get("/api/v1/history?from=30&to=20")).await;
     assert_eq!(s, StatusCode::BAD_REQUEST);
-    let (s, body) = call(&hub, get("/api/v1/history?from=20&to=25")).await;
+    let (s, body) = call(&st, get("/api/v1/history?from=20&to=25")).await;
     assert_eq!(s, StatusCode::OK);
     let h: serde_json::Value = serde_json::from_str(&body).unwrap();
     let pts = h["series"][0]["points"].as_array().unwrap();
@@ -274,8 +293,8 @@ async fn history_is_served_from_the_database_and_validated() {
 
 #[tokio::test]
 async fn metrics_carry_per_agent_series() {
-    let hub = hub(None);
-    let (s, body) = call(&hub, get("/metrics")).await;
+    let st = hub(None);
+    let (s, body) = call(&st, get("/metrics")).await;
     assert_eq!(s, StatusCode::OK);
     for i in 0..N {
         assert!(
@@ -288,4 +307,254 @@ async fn metrics_carry_per_agent_series() {
     }
     assert!(body.contains("netmarl_run_agents_alive 5"));
     assert!(body.ends_with("# EOF\n"));
+}
+
+/// A peer whose state queries wait at a gate the test opens, counting what it is asked.
+struct Held {
+    /// No permits until the test opens it.
+    gate: Semaphore,
+    /// Critic dimension of the run.
+    k: usize,
+    /// Answer every query with this failure instead of a state.
+    fail: Option<PeerError>,
+    asked: AtomicUsize,
+    in_flight: AtomicUsize,
+    max_in_flight: AtomicUsize,
+}
+
+impl Held {
+    fn new(k: usize, fail: Option<PeerError>) -> Arc<Self> {
+        Arc::new(Self {
+            gate: Semaphore::new(0),
+            k,
+            fail,
+            asked: AtomicUsize::new(0),
+            in_flight: AtomicUsize::new(0),
+            max_in_flight: AtomicUsize::new(0),
+        })
+    }
+    fn open(&self) {
+        self.gate.add_permits(1 << 20);
+    }
+    fn asked(&self) -> usize {
+        self.asked.load(Ordering::SeqCst)
+    }
+}
+
+/// Agent `i`'s state, numbered by the query that fetched it.
+fn view(i: usize, k: usize, query: usize) -> AgentView {
+    AgentView {
+        id: i,
+        run: "t".into(),
+        round: 11,
+        theta: vec![0.25; 5],
+        w: vec![query as f64; k],
+        ..AgentView::default()
+    }
+}
+
+impl Peers for Held {
+    fn state(&self, i: usize) -> PeerFuture<'_, AgentView> {
+        Box::pin(async move {
+            let query = self.asked.fetch_add(1, Ordering::SeqCst) + 1;
+            let now = self.in_flight.fetch_add(1, Ordering::SeqCst) + 1;
+            self.max_in_flight.fetch_max(now, Ordering::SeqCst);
+            self.gate.acquire().await.unwrap().forget();
+            self.in_flight.fetch_sub(1, Ordering::SeqCst);
+            match &self.fail {
+                Some(e) => Err(e.clone()),
+                None => Ok(view(i, self.k, query)),
+            }
+        })
+    }
+    fn control(&self, command: Command) -> PeerFuture<'_, ControlReply> {
+        Box::pin(async move {
+            match command {
+                Command::Resume => Err(PeerError::Refused("the plant refused: no".into())),
+                _ => Ok(ControlReply {
+                    v: PROTOCOL_VERSION,
+                    paused: command == Command::Pause,
+                    round: 11,
+                }),
+            }
+        })
+    }
+}
+
+/// A fed hub served with `peers`, states up to `max_age` old.
+fn served_by(peers: &Arc<Held>, max_age: Duration) -> AppState {
+    let hub = fed_hub();
+    let io = Io::new(N, peers.clone(), None, Some(TOKEN.into())).with_max_state_age(max_age);
+    AppState::new(hub, io)
+}
+
+const HOUR: Duration = Duration::from_secs(3600);
+
+/// Yields until `done()`, for at most ten seconds (tasks of this runtime progress meanwhile).
+async fn until(what: &str, done: impl Fn() -> bool) {
+    let wait = async {
+        while !done() {
+            tokio::task::yield_now().await;
+        }
+    };
+    if tokio::time::timeout(Duration::from_secs(10), wait)
+        .await
+        .is_err()
+    {
+        panic!("timed out waiting for {what}");
+    }
+}
+
+/// `count` concurrent `GET path`s, each with its status, headers and body.
+fn spawn_gets(
+    st: &AppState,
+    paths: impl IntoIterator<Item = String>,
+) -> tokio::task::JoinSet<(StatusCode, header::HeaderMap, String)> {
+    let mut set = tokio::task::JoinSet::new();
+    for path in paths {
+        let st = st.clone();
+        set.spawn(async move { respond(&st, get(&path)).await });
+    }
+    set
+}
+
+fn age_ms(headers: &header::HeaderMap) -> u64 {
+    let ms: u64 = headers["x-netmarl-age-ms"]
+        .to_str()
+        .unwrap()
+        .parse()
+        .unwrap();
+    let s: u64 = headers[header::AGE].to_str().unwrap().parse().unwrap();
+    assert_eq!(s, ms / 1000, "Age is the same age in whole seconds");
+    ms
+}
+
+#[tokio::test]
+async fn concurrent_requests_for_one_agent_share_one_query() {
+    let held = Held::new(fed_hub().k(), None);
+    let st = served_by(&held, HOUR);
+    let mut set = spawn_gets(&st, (0..16).map(|_| "/api/v1/agents/2".to_owned()));
+    until("one query and fifteen waiters", || {
+        held.asked() == 1 && st.io.states().totals().joined == 15
+    })
+    .await;
+    held.open();
+    let mut bodies = Vec::new();
+    while let Some(r) = set.join_next().await {
+        let (s, headers, body) = r.unwrap();
+        assert_eq!(s, StatusCode::OK, "{body}");
+        assert!(age_ms(&headers) <= HOUR.as_millis() as u64);
+        bodies.push(body);
+    }
+    assert_eq!(held.asked(), 1, "sixteen requests, one query");
+    assert!(bodies.iter().all(|b| *b == bodies[0]));
+    let v: AgentView = serde_json::from_str(&bodies[0]).unwrap();
+    assert_eq!((v.id, v.w[0]), (2, 1.0), "the body is the agent's state");
+    let (_, metrics) = call(&st, get("/metrics")).await;
+    assert!(
+        metrics.contains("netmarl_dashboard_state_queries_total 1\n"),
+        "{metrics}"
+    );
+    assert!(metrics.contains("netmarl_dashboard_state_requests_joined_total 15\n"));
+}
+
+#[tokio::test]
+async fn a_young_state_is_served_with_its_age_and_an_old_one_is_asked_again() {
+    let held = Held::new(fed_hub().k(), None);
+    held.open();
+    let st = served_by(&held, HOUR);
+    let (s, _, first) = respond(&st, get("/api/v1/agents/2")).await;
+    assert_eq!((s, held.asked()), (StatusCode::OK, 1));
+    // Within the bound: the same state, from the picture, with its age.
+    let (s, headers, again) = respond(&st, get("/api/v1/agents/2")).await;
+    assert_eq!((s, held.asked()), (StatusCode::OK, 1));
+    assert_eq!(again, first);
+    assert!(age_ms(&headers) <= HOUR.as_millis() as u64);
+    // The poll's states count as young too.
+    st.hub.on_poll(vec![view(3, st.hub.k(), 99)]);
+    let (_, _, polled) = respond(&st, get("/api/v1/agents/3")).await;
+    assert_eq!(held.asked(), 1);
+    assert_eq!(
+        serde_json::from_str::<AgentView>(&polled).unwrap().w[0],
+        99.0
+    );
+    // With no age allowed, every request asks.
+    let strict = served_by(&held, Duration::ZERO);
+    for expected in [2, 3] {
+        let (s, _, _) = respond(&strict, get("/api/v1/agents/2")).await;
+        assert_eq!((s, held.asked()), (StatusCode::OK, expected));
+    }
+}
+
+#[tokio::test]
+async fn queries_in_flight_are_bounded() {
+    const { assert!(N > MAX_INFLIGHT_QUERIES) };
+    let held = Held::new(fed_hub().k(), None);
+    let st = served_by(&held, HOUR);
+    let mut set = spawn_gets(&st, (0..N).map(|i| format!("/api/v1/agents/{i}")));
+    until("the bound of queries in flight", || {
+        held.in_flight.load(Ordering::SeqCst) == MAX_INFLIGHT_QUERIES
+    })
+    .await;
+    // The other request waits for a permit, however long the held ones take.
+    for _ in 0..1000 {
+        tokio::task::yield_now().await;
+    }
+    assert_eq!(held.asked(), MAX_INFLIGHT_QUERIES);
+    held.open();
+    while let Some(r) = set.join_next().await {
+        assert_eq!(r.unwrap().0, StatusCode::OK);
+    }
+    assert_eq!(held.asked(), N);
+    assert_eq!(
+        held.max_in_flight.load(Ordering::SeqCst),
+        MAX_INFLIGHT_QUERIES
+    );
+}
+
+#[tokio::test]
+async fn a_failed_query_is_shared_by_its_waiters_and_control_reaches_the_plant() {
+    let why = PeerError::Unavailable("agent 1 did not answer within 1s".into());
+    let held = Held::new(fed_hub().k(), Some(why));
+    let st = served_by(&held, HOUR);
+    let mut set = spawn_gets(&st, (0..8).map(|_| "/api/v1/agents/1".to_owned()));
+    until("one query and seven waiters", || {
+        held.asked() == 1 && st.io.states().totals().joined == 7
+    })
+    .await;
+    held.open();
+    while let Some(r) = set.join_next().await {
+        let (s, _, body) = r.unwrap();
+        assert_eq!(s, StatusCode::SERVICE_UNAVAILABLE);
+        assert!(body.contains("did not answer"), "{body}");
+    }
+    assert_eq!(held.asked(), 1, "the waiters share the failure");
+    let (s, body) = call(&st, post("/api/v1/run/pause", Some(TOKEN), vec![])).await;
+    assert_eq!(s, StatusCode::OK, "{body}");
+    let reply: ControlReply = serde_json::from_str(&body).unwrap();
+    assert!(reply.paused);
+    let (s, body) = call(&st, post("/api/v1/run/resume", Some(TOKEN), vec![])).await;
+    assert_eq!(s, StatusCode::BAD_GATEWAY);
+    assert!(body.contains("the plant refused"), "{body}");
+}
+
+#[tokio::test]
+async fn the_openapi_document_states_the_age_bound_and_headers() {
+    let (_, body) = call(&hub(None), get("/api/v1/openapi.json")).await;
+    let doc: serde_json::Value = serde_json::from_str(&body).unwrap();
+    let op = &doc["paths"]["/api/v1/agents/{id}"]["get"];
+    let text = op["description"].as_str().unwrap();
+    assert!(
+        text.contains(&format!("at most {} ms old", MAX_STATE_AGE.as_millis())),
+        "{text}"
+    );
+    assert!(
+        text.contains(&format!("at most {MAX_INFLIGHT_QUERIES} queries")),
+        "{text}"
+    );
+    let headers = &op["responses"]["200"]["headers"];
+    assert!(
+        headers["Age"].is_object() && headers["x-netmarl-age-ms"].is_object(),
+        "{op}"
+    );
 }

@@ -175,10 +175,7 @@ fn settle(
             }
         }
     }
-    write_atomically(
-        &stamp_file,
-        &serde_json::to_vec_pretty(&ours).expect("json"),
-    )
+    write_atomically(stamp_file, &serde_json::to_vec_pretty(&ours).expect("json"))
 }
 
 fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), DataDirError> {
