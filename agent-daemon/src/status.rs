@@ -163,3 +163,64 @@ pub(crate) fn reject(status: &AgentStatus, r: Reject, what: &str) {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use runtime::http::Status;
+
+    #[test]
+    fn metrics_keep_every_name_and_merge_the_core_and_callback_rejections() {
+        let dropped = Arc::new(AtomicU64::new(3));
+        let mut view = AgentView {
+            id: 2,
+            ..AgentView::default()
+        };
+        view.counters.rounds = 7;
+        view.counters.events_dropped = 1;
+        view.counters.rejected.insert("stale".into(), 4);
+        let status = AgentStatus::new(view, dropped);
+        status.rejects.count(Reject::Stale);
+        status.rejects.count(Reject::Malformed);
+        status.observe_round(0.01);
+        let v = status.view();
+        assert_eq!(v.counters.rejected.get("stale"), Some(&5));
+        assert_eq!(v.counters.rejected.get("malformed"), Some(&1));
+        assert_eq!(
+            v.counters.rejected.get("future"),
+            None,
+            "zero counts are left out"
+        );
+        assert_eq!(v.counters.events_dropped, 4);
+        let mut reg = Registry::default();
+        status.metrics(&mut reg);
+        let text = runtime::metrics::render(&reg).unwrap();
+        for name in [
+            "rounds_total",
+            "learning_steps_total",
+            "gossip_sent_total",
+            "gossip_sent_bytes_total",
+            "gossip_received_total",
+            "clipped_vectors_total",
+            "resyncs_total",
+            "gossip_timeouts_total",
+            "events_dropped_total",
+            "degree",
+            "round_duration_seconds_count",
+        ] {
+            assert!(
+                text.contains(&format!("netmarl_agent_{name}{{agent=\"2\"")),
+                "{name}: {text}"
+            );
+        }
+        assert!(
+            text.contains("netmarl_agent_rounds_total{agent=\"2\"} 7"),
+            "{text}"
+        );
+        assert!(
+            text.contains(r#"netmarl_agent_rejected_messages_total{agent="2",reason="stale"} 5"#)
+                && text.contains(r#"reason="future"} 0"#),
+            "every reason is listed: {text}"
+        );
+    }
+}
