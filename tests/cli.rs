@@ -339,6 +339,10 @@ fn up_stops_cleanly(mode: &[&str], sig: &str) {
         bad.len(),
         bad.join("\n")
     );
+    assert!(
+        !log.contains('\x1b'),
+        "colour codes in a redirected log:\n{log}"
+    );
 }
 
 #[test]

@@ -26,7 +26,8 @@ pub struct EmbeddedRun {
     pub layout: Layout,
     /// Every role's checkpoints.
     pub data_dir: PathBuf,
-    /// Discard the plant's and the agents' files of another run in `data_dir`.
+    /// Discard the plant's and the agents' files of another run in `data_dir` (the
+    /// dashboard's options say for its history).
     pub fresh: bool,
     /// Stop after this many rounds (none: until `stop`).
     pub rounds: Option<u64>,

@@ -12,7 +12,6 @@ use std::process::ExitCode;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use protocol::RunSpec;
-use protocol::secure::Role;
 
 use crate::args::SpecArgs;
 use crate::roles::dashboard::{DEFAULT_DASHBOARD, read_token, token_from_env, write_token};
@@ -46,8 +45,8 @@ pub struct UpArgs {
     /// Data directory (checkpoints); a rerun resumes from it.
     #[arg(long, default_value = "netmarl-data")]
     data_dir: PathBuf,
-    /// Discard every role's files in the data directory left by another run (checkpoints,
-    /// dashboard history) instead of refusing them.
+    /// Discard the files another run left in the data directory (every role's
+    /// checkpoints, the dashboard history, agents beyond N) instead of refusing them.
     #[arg(long)]
     fresh: bool,
     /// Address of the dashboard (API, page, metrics).
@@ -86,7 +85,6 @@ pub fn up(args: UpArgs) -> Result<ExitCode> {
     let token_file = if args.no_dashboard {
         None
     } else {
-        // A new token every start, written after the claims (it is a dashboard file).
         let file = if token_from_env() {
             None
         } else {
@@ -132,11 +130,8 @@ fn prepare(args: &UpArgs, spec: &RunSpec) -> Result<Layout> {
     };
     // Ports first: a second `up` must not touch the running one's data directory.
     preflight::check_ports(&preflight::ports(&l, plan))?;
-    let mut roles = Role::all(n);
-    if args.no_dashboard {
-        roles.retain(|r| *r != Role::Dashboard);
-    }
-    preflight::claim_all(&args.data_dir, spec, &roles, args.fresh)?;
+    let db = (!args.no_dashboard).then(|| dashboard_db(args));
+    preflight::claim_all(&args.data_dir, spec, db.as_deref(), args.fresh)?;
     if args.secure {
         // A fresh key set every start; `force` removes every file of the previous one.
         protocol::secure::generate(&protocol::secure::KeyOptions {
@@ -203,11 +198,15 @@ fn up_embedded(
             &spec.run,
             layout.dashboard_net(),
             args.dashboard,
-            Some(args.data_dir.join("dashboard.sqlite")),
+            Some(dashboard_db(args)),
             read_token(file.as_deref())?,
         )),
         None => None,
     };
+    let dashboard = dashboard.map(|mut d| {
+        d.fresh = args.fresh;
+        d
+    });
     let run = EmbeddedRun {
         spec,
         sessions: args.sessions,
@@ -238,6 +237,11 @@ fn up_embedded(
     } else {
         ExitCode::SUCCESS
     })
+}
+
+/// The dashboard's history file in the data directory.
+fn dashboard_db(args: &UpArgs) -> PathBuf {
+    args.data_dir.join("dashboard.sqlite")
 }
 
 /// The plant's final line.

@@ -132,21 +132,54 @@ fn taken_line(first: &PortUse, taken: &[&PortUse]) -> String {
     )
 }
 
-/// Claims the data directory for every role of the run (see `runtime::data_dir`): one
-/// line naming the directory and `--fresh` when a role's files are another run's; with
-/// `fresh`, every role's old files go first. The roles claim again when they start
-/// (claiming is idempotent), so this only moves the refusal before anything runs.
-pub fn claim_all(dir: &Path, spec: &RunSpec, roles: &[Role], fresh: bool) -> Result<()> {
+/// Claims the data directory for the plant and agents `0..n` and, when it runs, the
+/// dashboard's history file `dashboard_db`, by the rules the roles apply themselves
+/// (`runtime::data_dir::claim` and `claim_file`): one line naming the directory and
+/// `--fresh` when a role's files are another run's; with `fresh`, every role's old files
+/// go first. The roles claim again when they start (claiming is idempotent), so this only
+/// moves the refusal before anything runs.
+pub fn claim_all(
+    dir: &Path,
+    spec: &RunSpec,
+    dashboard_db: Option<&Path>,
+    fresh: bool,
+) -> Result<()> {
     if fresh {
-        // `up` kept a whole-spec stamp here before every role stamped its own files.
-        let legacy = dir.join("run-spec.json");
-        if legacy.exists() {
-            std::fs::remove_file(&legacy)
-                .map_err(|e| anyhow::anyhow!("cannot remove {}: {e}", legacy.display()))?;
-        }
+        remove_leftovers(dir, spec.config.n)?;
     }
+    let roles = std::iter::once(Role::Plant).chain((0..spec.config.n).map(Role::Agent));
     for role in roles {
         runtime::data_dir::claim(dir, &role.name(), spec, fresh)?;
+    }
+    if let Some(db) = dashboard_db {
+        runtime::data_dir::claim_file(db, &Role::Dashboard.name(), spec, fresh)?;
+    }
+    Ok(())
+}
+
+/// What `up --fresh` discards besides the files of this run's roles: agents beyond this
+/// run's N (a smaller run leaves them to nobody) and `run-spec.json`, the whole-spec stamp
+/// `up` kept before every role stamped its own files.
+fn remove_leftovers(dir: &Path, n: usize) -> Result<()> {
+    let entries = match std::fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => bail!("cannot read {}: {e}", dir.display()),
+    };
+    for entry in entries {
+        let path = entry?.path();
+        let Some(name) = path.file_name().and_then(|f| f.to_str()) else {
+            continue;
+        };
+        let beyond_n = name
+            .strip_prefix("agent-")
+            .and_then(|rest| rest.split_once('.'))
+            .and_then(|(id, _)| id.parse::<usize>().ok())
+            .is_some_and(|id| id >= n);
+        if (beyond_n || name == "run-spec.json") && path.is_file() {
+            std::fs::remove_file(&path)
+                .map_err(|e| anyhow::anyhow!("cannot remove {}: {e}", path.display()))?;
+        }
     }
     Ok(())
 }
@@ -222,22 +255,37 @@ mod tests {
                 .spec()
                 .unwrap()
         };
-        let roles = Role::all(2);
-        claim_all(dir.path(), &spec("1"), &roles, false).unwrap();
+        let db = dir.path().join("dashboard.sqlite");
+        let claim = |seed, fresh| claim_all(dir.path(), &spec(seed), Some(&db), fresh);
+        claim("1", false).unwrap();
         std::fs::write(dir.path().join("agent-1.ckpt"), b"x").unwrap();
+        // Agent 7 of an earlier, larger run, and a file that only looks like an agent's.
+        std::fs::write(dir.path().join("agent-7.ckpt"), b"x").unwrap();
+        std::fs::write(dir.path().join("agent-x.notes"), b"x").unwrap();
+        std::fs::write(&db, b"x").unwrap();
         std::fs::write(dir.path().join("run-spec.json"), b"{}").unwrap();
-        claim_all(dir.path(), &spec("1"), &roles, false).unwrap();
-        let err = claim_all(dir.path(), &spec("2"), &roles, false)
-            .unwrap_err()
-            .to_string();
+        std::fs::write(dir.path().join("dashboard.token"), b"t").unwrap();
+        claim("1", false).unwrap();
+        let err = claim("2", false).unwrap_err().to_string();
         assert!(
             err.contains(&dir.path().display().to_string()) && err.contains("--fresh"),
             "{err}"
         );
         assert!(err.contains("seed 1 -> 2"), "{err}");
-        claim_all(dir.path(), &spec("2"), &roles, true).unwrap();
+        claim("2", true).unwrap();
         assert!(!dir.path().join("agent-1.ckpt").exists());
+        assert!(
+            !dir.path().join("agent-7.ckpt").exists(),
+            "agents beyond N go"
+        );
+        assert!(dir.path().join("agent-x.notes").exists());
+        assert!(!db.exists(), "the other run's history goes");
         assert!(!dir.path().join("run-spec.json").exists());
-        claim_all(dir.path(), &spec("2"), &roles, false).unwrap();
+        // The token is up's, written every start, not part of the dashboard's history.
+        assert!(dir.path().join("dashboard.token").exists());
+        claim("2", false).unwrap();
+        // Without the dashboard its history is not claimed.
+        std::fs::write(&db, b"x").unwrap();
+        claim_all(dir.path(), &spec("2"), None, false).unwrap();
     }
 }

@@ -90,8 +90,7 @@ fn agent_command(exe: &Path, args: &UpArgs, spec: &RunSpec, l: &Layout, i: usize
     c
 }
 
-/// `netmarl dashboard` dialing every role. No `--fresh`: `up` discarded another run's
-/// history before writing this start's token, which is a dashboard file too.
+/// `netmarl dashboard` dialing every role.
 fn dashboard_command(
     exe: &Path,
     args: &UpArgs,
@@ -108,7 +107,10 @@ fn dashboard_command(
     if let Some(f) = l.config(Role::Dashboard) {
         c.arg("--zenoh-config").arg(f);
     }
-    c.arg("--db").arg(args.data_dir.join("dashboard.sqlite"));
+    c.arg("--db").arg(super::dashboard_db(args));
+    if args.fresh {
+        c.arg("--fresh");
+    }
     if let Some(f) = token_file {
         c.arg("--token-file").arg(f);
     }

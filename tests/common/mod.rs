@@ -212,14 +212,14 @@ pub fn get_json(addr: SocketAddr, path: &str) -> Option<Value> {
 }
 
 /// The lines of a role's log that a clean run must not print: tracing's `ERROR` and
-/// `WARN` levels (plain text, as written to a file) and `error:` lines of `main`.
+/// `WARN` levels (in the level column, colour codes or not) and `error:` lines of `main`.
 pub fn problems(log: &str) -> Vec<String> {
     log.lines()
         .filter(|l| {
             l.starts_with("error:")
                 || l.split_whitespace()
-                    .take(3)
-                    .any(|w| w == "ERROR" || w == "WARN")
+                    .take(2)
+                    .any(|w| w.contains("ERROR") || w.contains("WARN"))
         })
         .map(str::to_owned)
         .collect()
