@@ -85,6 +85,12 @@ mod tests {
     use crate::core::{PlantView, WindowRejects};
     use runtime::http::Status;
 
+    fn scrape(status: &PlantStatus) -> String {
+        let mut reg = Registry::default();
+        status.metrics(&mut reg);
+        runtime::metrics::render(&reg).expect("renders")
+    }
+
     #[test]
     fn metrics_keep_their_names_and_merge_both_rejection_counts() {
         let status = PlantStatus::new(PlantSnapshot {
@@ -101,18 +107,18 @@ mod tests {
         });
         status.rejects.count(protocol::Reject::Malformed);
         status.wait_seconds.observe(0.01);
-        let mut reg = Registry::default();
-        status.metrics(&mut reg);
-        let text = runtime::metrics::render(&reg).unwrap();
-        for line in [
+        let text = scrape(&status);
+        let absent: Vec<&str> = [
             "netmarl_plant_rounds_total 7",
             "netmarl_plant_missing_actions_total 2",
             "netmarl_plant_rejected_messages_total 5",
             "netmarl_plant_round 9",
             "netmarl_plant_action_wait_seconds_count 1",
-        ] {
-            assert!(text.contains(line), "{line} in\n{text}");
-        }
+        ]
+        .into_iter()
+        .filter(|line| !text.contains(line))
+        .collect();
+        assert!(absent.is_empty(), "{absent:?} not in\n{text}");
         let state: PlantView = serde_json::from_str(&status.state_json()).unwrap();
         assert_eq!(state.rounds_run, 7);
     }
