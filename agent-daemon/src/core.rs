@@ -264,8 +264,10 @@ impl AgentCore {
                 let resumed = self.agent.steps() > 0;
                 self.agent.start(s);
                 self.view.counters.resyncs += u64::from(resumed);
+                // Worth a line when it restarts learning (a plant restart), not at the start.
+                let level = if resumed { Level::INFO } else { Level::DEBUG };
                 out.push(Command::Log(
-                    Level::INFO,
+                    level,
                     format!("prompted for round {round}: a new chain starts"),
                 ));
                 self.act(round, out)
