@@ -1,7 +1,8 @@
 //! The dashboard against a real run: `netmarl up --no-dashboard` (plant and agents,
 //! embedded) and `netmarl dashboard` as its own process, so it can be killed and started
-//! again. Every value the dashboard reports is checked against the agents' own `/state`.
-//! Every wait is bounded; no assertion is on speed.
+//! again. Every value the dashboard reports is checked against the agents' own `/state`;
+//! the history of another run spec is refused, and `--fresh` discards it. Every wait is
+//! bounded; no assertion is on speed.
 
 use std::net::SocketAddr;
 use std::time::Duration;
@@ -9,7 +10,9 @@ use std::time::Duration;
 use serde_json::Value;
 
 mod common;
-use common::{Proc, bits, free_ports, get_json, http, state, wait_for, wait_or};
+use common::{
+    Proc, bits, free_ports, get_json, http, problems, state, wait_exit, wait_for, wait_or,
+};
 
 const N: usize = 6;
 const TOKEN: &str = "test-token-0123456789abcdef";
@@ -52,7 +55,10 @@ fn the_dashboard_reports_what_the_agents_report_and_keeps_history_across_a_resta
         s(&"--http"),
         s(&dash),
         s(&"--db"),
-        d.join("dash.sqlite").display().to_string(),
+        d.join("hist")
+            .join("dashboard.sqlite")
+            .display()
+            .to_string(),
         s(&"--token-file"),
         d.join("token").display().to_string(),
     ];
@@ -60,7 +66,7 @@ fn the_dashboard_reports_what_the_agents_report_and_keeps_history_across_a_resta
         dash_args.push(s(&"--connect"));
         dash_args.push(format!("tcp/127.0.0.1:{}", base + p));
     }
-    let mut dashboard = Proc::start(dash_args, d.join("dashboard.log"));
+    let mut dashboard = Proc::start(dash_args.clone(), d.join("dashboard.log"));
     let logs = || {
         let mut out = String::new();
         for f in ["up.log", "dashboard.log"] {
@@ -325,9 +331,76 @@ fn the_dashboard_reports_what_the_agents_report_and_keeps_history_across_a_resta
         },
     );
 
-    // 7. Both stop cleanly.
+    let h = get_json(dash, "/api/v1/history?series=reward_window&points=2000").unwrap();
+    let old_last = pts(&h).last().unwrap()[0].as_f64().unwrap() as u64;
     let st = dashboard.terminate().unwrap();
     assert!(st.success(), "dashboard exited with {st}\n{}", logs());
+    refuses_another_runs_history_and_fresh_discards_it(d, dash, &dash_args, old_last);
+
+    // 8. The run stops cleanly.
     let st = up.terminate().unwrap();
     assert!(st.success(), "up exited with {st}\n{}", logs());
+}
+
+/// 7. The stamp of the history says another seed: the dashboard refuses in one line
+/// naming the directory and `--fresh`, and touches nothing; with `--fresh` it discards
+/// the old curves (whose last round is `old_last`), records anew, and stops without an
+/// ERROR or WARN line.
+fn refuses_another_runs_history_and_fresh_discards_it(
+    d: &std::path::Path,
+    dash: SocketAddr,
+    dash_args: &[String],
+    old_last: u64,
+) {
+    let hist = d.join("hist");
+    let stamp = hist.join("dashboard.spec.json");
+    let mut other: Value = serde_json::from_slice(&std::fs::read(&stamp).unwrap()).unwrap();
+    let seed = other["config"]["seed"].as_u64().unwrap();
+    other["config"]["seed"] = (seed + 1).into();
+    std::fs::write(&stamp, serde_json::to_vec(&other).unwrap()).unwrap();
+    let db_size = std::fs::metadata(hist.join("dashboard.sqlite"))
+        .unwrap()
+        .len();
+
+    let mut refused = Proc::start(dash_args.to_vec(), d.join("refused.log"));
+    let status = wait_exit(
+        refused.child.as_mut().unwrap(),
+        "the refusing dashboard",
+        Duration::from_secs(60),
+    );
+    let text = std::fs::read_to_string(d.join("refused.log")).unwrap();
+    assert!(!status.success(), "{text}");
+    let line = text
+        .lines()
+        .find(|l| l.contains("--fresh"))
+        .unwrap_or_else(|| panic!("no line names --fresh:\n{text}"));
+    assert!(line.contains(&hist.display().to_string()), "{line}");
+    assert!(
+        line.contains(&format!("seed {} -> {seed}", seed + 1)),
+        "{line}"
+    );
+    assert_eq!(
+        std::fs::metadata(hist.join("dashboard.sqlite"))
+            .unwrap()
+            .len(),
+        db_size,
+        "a refusal touches nothing"
+    );
+
+    let mut args = dash_args.to_vec();
+    args.push("--fresh".into());
+    let mut fresh = Proc::start(args, d.join("fresh.log"));
+    let h = wait_for("fresh history", Duration::from_secs(60), || {
+        get_json(dash, "/api/v1/history?series=reward_window&points=2000")
+            .filter(|h| h["series"][0]["stored"].as_u64().unwrap_or(0) >= 3)
+    });
+    let first = h["series"][0]["points"][0][0].as_f64().unwrap() as u64;
+    assert!(
+        first > old_last,
+        "the old history is gone: first point at round {first}, the old one ended at {old_last}"
+    );
+    let st = fresh.terminate().unwrap();
+    let log = std::fs::read_to_string(d.join("fresh.log")).unwrap();
+    assert!(st.success(), "{log}");
+    assert_eq!(problems(&log), Vec::<String>::new(), "a clean stop:\n{log}");
 }
