@@ -1,7 +1,9 @@
 //! The one event loop every daemon runs around its core.
 
 use std::future::Future;
-use std::time::{Duration, Instant};
+use std::time::Duration;
+
+use tokio::time::Instant;
 
 use tokio::sync::mpsc;
 
@@ -50,7 +52,8 @@ pub trait Executor<C> {
     fn execute(&mut self, command: C) -> Result<Flow, Self::Error>;
 }
 
-/// The daemon's time origin: `now()` is the [`Duration`] since it started.
+/// The daemon's time origin: `now()` is the [`Duration`] since it started. It reads
+/// tokio's clock, the one the loop's timer sleeps on (so a paused test clock pauses it).
 #[derive(Debug, Clone, Copy)]
 pub struct Clock {
     epoch: Instant,
@@ -74,8 +77,8 @@ impl Clock {
         self.epoch.elapsed()
     }
     /// The instant `at` after the start.
-    pub fn instant(&self, at: Duration) -> tokio::time::Instant {
-        (self.epoch + at).into()
+    pub fn instant(&self, at: Duration) -> Instant {
+        self.epoch + at
     }
 }
 
@@ -91,8 +94,8 @@ pub enum Ended {
 }
 
 /// Runs `core` until `shutdown` resolves, a command stops the loop, or the event channel
-/// closes. Events are handled one at a time in arrival order; the timer fires when the
-/// core's armed deadline is reached and no event is waiting.
+/// closes. Events are handled one at a time in arrival order; once the core's armed
+/// deadline has come, the timer is handled before any further event.
 pub async fn drive<C, X>(
     core: &mut C,
     exec: &mut X,
@@ -107,15 +110,25 @@ where
     tokio::pin!(shutdown);
     let mut out = Vec::new();
     loop {
-        let wake = core.wake_at().map(|t| clock.instant(t));
-        let input = tokio::select! {
-            biased;
-            () = &mut shutdown => return Ok(Ended::Shutdown),
-            ev = events.recv() => match ev {
-                Some(ev) => Input::Event(ev),
-                None => return Ok(Ended::Closed),
-            },
-            () = sleep_until(wake) => Input::Timer,
+        let wake = core.wake_at();
+        let input = if wake.is_some_and(|t| t <= clock.now()) {
+            // A deadline that has come goes first: a stream of events (a flood of stale
+            // messages, a busy run) must never hold a deadline back.
+            tokio::select! {
+                biased;
+                () = &mut shutdown => return Ok(Ended::Shutdown),
+                () = std::future::ready(()) => Input::Timer,
+            }
+        } else {
+            tokio::select! {
+                biased;
+                () = &mut shutdown => return Ok(Ended::Shutdown),
+                ev = events.recv() => match ev {
+                    Some(ev) => Input::Event(ev),
+                    None => return Ok(Ended::Closed),
+                },
+                () = sleep_until(wake.map(|t| clock.instant(t))) => Input::Timer,
+            }
         };
         core.handle(clock.now(), input, &mut out);
         for command in out.drain(..) {
@@ -199,6 +212,54 @@ mod tests {
         assert_eq!(ended, Ended::Finished);
         assert_eq!(core.seen, [1, 2]);
         assert_eq!(log.0, ["event", "event", "stop"]);
+    }
+
+    /// Arms a deadline at 1 ms on its first event; records the order of inputs.
+    #[derive(Default)]
+    struct Order {
+        inputs: Vec<Option<u32>>,
+        armed: Option<Duration>,
+    }
+
+    impl Core for Order {
+        type Event = u32;
+        type Command = &'static str;
+        fn handle(&mut self, _now: Duration, input: Input<u32>, out: &mut Vec<&'static str>) {
+            match input {
+                Input::Event(e) => {
+                    if self.inputs.is_empty() {
+                        self.armed = Some(Duration::from_millis(1));
+                    }
+                    self.inputs.push(Some(e));
+                }
+                Input::Timer => {
+                    self.armed = None;
+                    self.inputs.push(None);
+                    out.push("stop");
+                }
+            }
+        }
+        fn wake_at(&self) -> Option<Duration> {
+            self.armed
+        }
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_due_deadline_goes_before_queued_events() {
+        let (tx, mut rx) = mpsc::channel(8);
+        for i in 0..5 {
+            tx.send(i).await.unwrap();
+        }
+        let clock = Clock::new();
+        let mut core = Order::default();
+        let mut log = Log(Vec::new());
+        // The first event arms 1 ms; by the time it is handled, 2 ms have passed.
+        tokio::time::advance(Duration::from_millis(2)).await;
+        let ended = drive(&mut core, &mut log, &mut rx, clock, std::future::pending())
+            .await
+            .unwrap();
+        assert_eq!(ended, Ended::Finished);
+        assert_eq!(core.inputs, [Some(0), None], "the timer beat events 1 to 4");
     }
 
     #[tokio::test(start_paused = true)]
