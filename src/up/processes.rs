@@ -22,21 +22,25 @@ pub fn up_processes(
 ) -> Result<ExitCode> {
     let exe = std::env::current_exe().context("cannot find the netmarl binary")?;
     let mut children = Vec::new();
-    for i in 0..spec.config.n {
-        let child = agent_command(&exe, args, spec, l, i)
-            .spawn()
-            .with_context(|| format!("cannot start agent {i}"))?;
-        children.push(child);
-    }
+    let mut commands: Vec<(String, Command)> = (0..spec.config.n)
+        .map(|i| (format!("agent {i}"), agent_command(&exe, args, spec, l, i)))
+        .collect();
     if let Some(token_file) = dashboard {
-        let child = dashboard_command(&exe, args, spec, l, token_file.as_deref())
-            .spawn()
-            .context("cannot start the dashboard")?;
-        children.push(child);
+        let c = dashboard_command(&exe, args, spec, l, token_file.as_deref());
+        commands.push(("the dashboard".into(), c));
     }
-    let plant = plant_command(&exe, args, l)
-        .spawn()
-        .context("cannot start the plant")?;
+    commands.push(("the plant".into(), plant_command(&exe, args, l)));
+    for (what, mut c) in commands {
+        match c.spawn() {
+            Ok(child) => children.push(child),
+            Err(e) => {
+                // Leave no role of a half-started run behind.
+                stop_all(children);
+                return Err(e).with_context(|| format!("cannot start {what}"));
+            }
+        }
+    }
+    let plant = children.pop().expect("the plant was started last");
     match wait_plant(plant)? {
         Some(view) => print_summary(&view),
         None => eprintln!("error: the plant ended without a final state (see its log above)"),
