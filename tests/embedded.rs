@@ -116,11 +116,12 @@ async fn a_secure_per_role_run_equals_the_simulator() {
     assert_equals_simulator("sec", &views);
 }
 
-/// `count` consecutive UDP ports free on 127.0.0.1 (QUIC endpoints), checked by binding.
+/// `count` consecutive UDP ports free on 127.0.0.1 (QUIC endpoints), checked by binding,
+/// below Linux's ephemeral range (the run's own outgoing sockets could take one there).
 fn free_udp_block(count: u16) -> u16 {
-    let offset = (std::process::id() % 997) as u16 * 37;
-    (0..500u16)
-        .map(|k| 20_000 + (offset + k * 97) % 40_000)
+    let offset = std::process::id() % 12_000;
+    (0..500u32)
+        .map(|k| (20_000 + (offset + k * 97) % 12_000) as u16)
         .find(|&b| (0..count).all(|i| std::net::UdpSocket::bind(("127.0.0.1", b + i)).is_ok()))
         .expect("a free block of UDP ports")
 }

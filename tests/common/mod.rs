@@ -13,14 +13,16 @@ use serde_json::Value;
 /// The binary under test.
 pub const EXE: &str = env!("CARGO_BIN_EXE_netmarl");
 
-/// A free block of `count` TCP ports on every address in `ips` (checked by binding).
+/// A free block of `count` TCP ports on every address in `ips` (checked by binding),
+/// below Linux's ephemeral range (32768-60999): there, an outgoing connection of the run
+/// itself could take a port between this check and the role's bind.
 pub fn free_ports(ips: &[[u8; 4]], count: u16) -> u16 {
     static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
-    let offset = (std::process::id() * 211) % 30_000;
+    let offset = (std::process::id() * 211) % 12_000;
     loop {
         let k = NEXT.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
         assert!(k < 500, "no free port block");
-        let base = (20_000 + (offset + k * 97) % 40_000) as u16;
+        let base = (20_000 + (offset + k * 97) % 12_000) as u16;
         let all_free = (0..count).all(|p| {
             ips.iter()
                 .all(|ip| std::net::TcpListener::bind(SocketAddr::from((*ip, base + p))).is_ok())
