@@ -480,7 +480,7 @@ fn a_restarted_plant_prompts_at_its_checkpoint_and_every_agent_starts_there() {
         .clone()
         .expect("the plant checkpoints every 25 rounds");
     let (ck_round, ck_state) = (ck.round, ck.plant.state());
-    assert!(ck_round <= 80 && ck_round >= 50, "{ck_round}");
+    assert!((50..=80).contains(&ck_round), "{ck_round}");
     sys.queue.clear();
     sys.plant = PlantCore::new(&sys.spec, Some(100), Some(ck)).unwrap();
     for agent in 0..sys.n() {
