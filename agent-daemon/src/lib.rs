@@ -27,10 +27,11 @@ use protocol::zenoh::pubsub::Subscriber;
 use protocol::zenoh::query::Queryable;
 use protocol::zenoh::sample::SampleKind;
 use protocol::zenoh::{self, Wait};
-use protocol::{Keys, NetOptions, Reject, RunSpec, SpecError};
+use protocol::{Keys, Reject, RunSpec, SpecError};
+use runtime::data_dir::DataDir;
 use runtime::events::EventSender;
 use runtime::http::Status;
-use runtime::session::SessionHandle;
+use runtime::session::{Network, SessionHandle};
 use runtime::{Clock, RuntimeError, ZenohResult};
 use thiserror::Error;
 use tracing::{info, warn};
@@ -65,20 +66,14 @@ pub struct AgentOptions {
     pub id: usize,
     /// Run id (key prefix).
     pub run: String,
-    /// Zenoh endpoints and scouting.
-    pub net: NetOptions,
-    /// Directory for the checkpoint.
-    pub data_dir: PathBuf,
-    /// Discard this agent's files in `data_dir` (another run's checkpoint) instead of
-    /// refusing them.
-    pub fresh: bool,
+    /// Its zenoh session: its own (endpoints, scouting) or an embedded run's.
+    pub network: Network,
+    /// Where its checkpoint lives (`fresh`: discard another run's).
+    pub data: DataDir,
     /// Address of `/healthz`, `/metrics`, `/state` (none: no HTTP).
     pub http: Option<SocketAddr>,
     /// How long to keep asking for the run spec before giving up.
     pub spec_timeout: Duration,
-    /// A session shared by every role of an embedded run (then `net` is unused and the
-    /// session is left open at the end); none: open one from `net`.
-    pub shared_session: Option<zenoh::Session>,
 }
 
 /// Why the agent stopped with an error.
@@ -122,7 +117,7 @@ pub async fn run(
     shutdown: impl Future<Output = ()>,
 ) -> Result<AgentView, DaemonError> {
     let keys = Keys::new(&opts.run).map_err(RuntimeError::from)?;
-    let session = SessionHandle::open(&opts.net, opts.shared_session.as_ref()).await?;
+    let session = SessionHandle::connect(&opts.network).await?;
     let result = serve(&opts, &keys, session.session(), shutdown).await;
     let closed = session.close().await;
     let view = result?;
@@ -146,9 +141,10 @@ async fn serve(
             n: model.cfg.n,
         });
     }
-    runtime::data_dir::claim(&opts.data_dir, &format!("agent-{me}"), &spec, opts.fresh)
+    opts.data
+        .claim(&format!("agent-{me}"), &spec)
         .map_err(RuntimeError::from)?;
-    let ckpt_path = opts.data_dir.join(format!("agent-{me}.ckpt"));
+    let ckpt_path = opts.data.file(&format!("agent-{me}.ckpt"));
     let (agent, restored) = load(&model, me, &ckpt_path)?;
     let clock = Clock::new();
     let mut core = AgentCore::new(agent, &spec, restored, clock.now());

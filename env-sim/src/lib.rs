@@ -24,8 +24,9 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use protocol::checkpoint::{self, Loaded};
-use protocol::{Keys, NetOptions, RunSpec, zenoh};
-use runtime::session::SessionHandle;
+use protocol::{Keys, RunSpec};
+use runtime::data_dir::DataDir;
+use runtime::session::{Network, SessionHandle};
 use runtime::{Clock, Core, Ended, Executor, Flow, Input, RuntimeError};
 use thiserror::Error;
 use tokio::sync::mpsc;
@@ -55,20 +56,14 @@ pub const CHECKPOINT_FORMAT: &str = "netmarl-plant";
 pub struct PlantOptions {
     /// The run it serves.
     pub spec: RunSpec,
-    /// Zenoh endpoints (the plant listens; agents dial it).
-    pub net: NetOptions,
-    /// Directory for the checkpoint.
-    pub data_dir: PathBuf,
-    /// Discard the plant's files in `data_dir` (another run's checkpoint) instead of
-    /// refusing them.
-    pub fresh: bool,
+    /// Its zenoh session: its own (the plant listens, agents dial it) or an embedded run's.
+    pub network: Network,
+    /// Where its checkpoint lives (`fresh`: discard another run's).
+    pub data: DataDir,
     /// Address of `/healthz`, `/metrics`, `/state`.
     pub http: Option<SocketAddr>,
     /// Stop after this many rounds (none: run until shutdown).
     pub rounds: Option<u64>,
-    /// A session shared by every role of an embedded run (then `net` is unused and the
-    /// session is left open at the end); none: open one from `net`.
-    pub shared_session: Option<zenoh::Session>,
 }
 
 /// Why the plant stopped with an error.
@@ -95,13 +90,14 @@ pub async fn run(
     shutdown: impl Future<Output = ()>,
 ) -> Result<PlantView, PlantError> {
     let keys = Keys::new(&opts.spec.run).map_err(RuntimeError::from)?;
-    runtime::data_dir::claim(&opts.data_dir, ROLE, &opts.spec, opts.fresh)
+    opts.data
+        .claim(ROLE, &opts.spec)
         .map_err(RuntimeError::from)?;
-    let ckpt_path = opts.data_dir.join("plant.ckpt");
+    let ckpt_path = opts.data.file("plant.ckpt");
     let mut core = PlantCore::new(&opts.spec, opts.rounds, restore(&ckpt_path)?)?;
     let status = Arc::new(PlantStatus::new(core.snapshot()));
     let http = runtime::http::serve_status(opts.http, status.clone()).await?;
-    let session = match SessionHandle::open(&opts.net, opts.shared_session.as_ref()).await {
+    let session = match SessionHandle::connect(&opts.network).await {
         Ok(s) => s,
         Err(e) => {
             runtime::http::stop(http).await;

@@ -53,6 +53,35 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> DataDirError + '_ {
     }
 }
 
+/// A role's data directory as its options name it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct DataDir {
+    /// The directory.
+    pub path: PathBuf,
+    /// Discard the role's files of another run instead of refusing them.
+    pub fresh: bool,
+}
+
+impl DataDir {
+    /// `path`, keeping what is there.
+    pub fn new(path: impl Into<PathBuf>) -> Self {
+        Self {
+            path: path.into(),
+            fresh: false,
+        }
+    }
+
+    /// Claims the directory for `role` of the run `spec` ([`claim`]).
+    pub fn claim(&self, role: &str, spec: &RunSpec) -> Result<(), DataDirError> {
+        claim(&self.path, role, spec, self.fresh)
+    }
+
+    /// The path of `file` in the directory.
+    pub fn file(&self, file: &str) -> PathBuf {
+        self.path.join(file)
+    }
+}
+
 /// What identifies a run's files: the run id and the algorithm's configuration.
 fn stamp(spec: &RunSpec) -> Value {
     serde_json::json!({ "run": spec.run, "config": spec.config })

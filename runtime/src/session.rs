@@ -5,6 +5,21 @@ use protocol::zenoh;
 
 use crate::error::{RuntimeError, ZenohResult};
 
+/// Where a daemon's zenoh session comes from.
+#[derive(Clone, Debug)]
+pub enum Network {
+    /// A session of its own, opened from these options and closed at the daemon's end.
+    Own(NetOptions),
+    /// The session every role of an embedded run shares: left open, the run closes it.
+    Shared(zenoh::Session),
+}
+
+impl From<NetOptions> for Network {
+    fn from(net: NetOptions) -> Self {
+        Self::Own(net)
+    }
+}
+
 /// The session a daemon runs on, and whether closing it is the daemon's job.
 #[derive(Debug)]
 pub struct SessionHandle {
@@ -35,6 +50,14 @@ impl SessionHandle {
             session,
             owned: true,
         })
+    }
+
+    /// The session `network` names: the shared one, or a new one (see [`Self::open`]).
+    pub async fn connect(network: &Network) -> Result<Self, RuntimeError> {
+        match network {
+            Network::Own(net) => Self::open(net, None).await,
+            Network::Shared(s) => Self::open(&NetOptions::default(), Some(s)).await,
+        }
     }
 
     /// The session.

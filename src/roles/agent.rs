@@ -41,12 +41,13 @@ pub fn agent(args: AgentArgs) -> Result<ExitCode> {
     let opts = agent_daemon::AgentOptions {
         id: args.id,
         run: args.run,
-        net: args.net.options(),
-        data_dir: args.data_dir,
-        fresh: args.fresh,
+        network: args.net.options().into(),
+        data: runtime::data_dir::DataDir {
+            path: args.data_dir,
+            fresh: args.fresh,
+        },
         http: args.http,
         spec_timeout: Duration::from_secs(args.spec_timeout_s),
-        shared_session: None,
     };
     let view = runtime()?
         .block_on(agent_daemon::run(opts, shutdown_signal()))

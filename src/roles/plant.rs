@@ -37,12 +37,13 @@ pub struct PlantArgs {
 pub fn plant(args: PlantArgs) -> Result<ExitCode> {
     let opts = env_sim::PlantOptions {
         spec: args.spec.spec()?,
-        net: args.net.options(),
-        data_dir: args.data_dir,
-        fresh: args.fresh,
+        network: args.net.options().into(),
+        data: runtime::data_dir::DataDir {
+            path: args.data_dir,
+            fresh: args.fresh,
+        },
         http: args.http,
         rounds: args.rounds,
-        shared_session: None,
     };
     let view = runtime()?
         .block_on(env_sim::run(opts, shutdown_signal()))

@@ -8,7 +8,8 @@ use std::time::Duration;
 use anyhow::{Context, Result, anyhow};
 use env_sim::PlantView;
 use protocol::{AgentView, RunSpec};
-use runtime::session::SessionHandle;
+use runtime::data_dir::DataDir;
+use runtime::session::{Network, SessionHandle};
 use tokio::sync::watch;
 use tokio::task::JoinHandle;
 
@@ -103,6 +104,14 @@ async fn open_shared(run: &EmbeddedRun) -> Result<Option<SessionHandle>> {
     }
 }
 
+/// A role's own session from `net`, or the run's shared one.
+fn network(net: protocol::NetOptions, shared: &Option<protocol::zenoh::Session>) -> Network {
+    match shared {
+        Some(s) => Network::Shared(s.clone()),
+        None => Network::Own(net),
+    }
+}
+
 /// Spawns every role; they all stop when `Started::stop` is set.
 fn start(run: EmbeddedRun, shared: Option<protocol::zenoh::Session>) -> Started {
     let (stop, stop_rx) = watch::channel(false);
@@ -110,29 +119,29 @@ fn start(run: EmbeddedRun, shared: Option<protocol::zenoh::Session>) -> Started 
         let _ = rx.wait_for(|s| *s).await;
     };
     let l = &run.layout;
+    let data = DataDir {
+        path: run.data_dir.clone(),
+        fresh: run.fresh,
+    };
     let agents = (0..run.spec.config.n)
         .map(|i| {
             let opts = agent_daemon::AgentOptions {
                 id: i,
                 run: run.spec.run.clone(),
-                net: l.agent_net(i),
-                data_dir: run.data_dir.clone(),
-                fresh: run.fresh,
+                network: network(l.agent_net(i), &shared),
+                data: data.clone(),
                 http: run.http.then_some(l.agent_http[i]),
                 spec_timeout: Duration::from_secs(60),
-                shared_session: shared.clone(),
             };
             let stopped = stopped(stop_rx.clone());
             tokio::spawn(async move { Ok(agent_daemon::run(opts, stopped).await?) })
         })
         .collect();
     let plant_opts = env_sim::PlantOptions {
-        net: l.plant_net(),
-        data_dir: run.data_dir.clone(),
-        fresh: run.fresh,
+        network: network(l.plant_net(), &shared),
+        data,
         http: run.http.then_some(l.plant_http),
         rounds: run.rounds,
-        shared_session: shared.clone(),
         spec: run.spec,
     };
     let plant_stopped = stopped(stop_rx.clone());
