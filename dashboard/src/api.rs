@@ -274,7 +274,11 @@ async fn get_agent(State(st): Hs, Path(id): Path<String>) -> Result<Response, Ap
         )
     })?;
     let served = st.io.states.get(&st.hub, i).await?;
-    let mut r = Json(&*served.view).into_response();
+    let mut r = (
+        [(header::CONTENT_TYPE, "application/json")],
+        served.state.json.clone(),
+    )
+        .into_response();
     let h = r.headers_mut();
     h.insert(header::AGE, HeaderValue::from(served.age.as_secs()));
     let ms = u64::try_from(served.age.as_millis()).unwrap_or(u64::MAX);

@@ -9,6 +9,7 @@ use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use axum::body::Bytes;
 use marl_core::Model;
 use marl_core::nalgebra::DVector;
 use prometheus_client::metrics::family::Family;
@@ -41,9 +42,8 @@ struct Live {
     telemetry: BTreeMap<usize, (TelemetryMsg, Instant)>,
     /// The last few telemetry messages per agent, so the graph is drawn from one round.
     recent: BTreeMap<usize, VecDeque<TelemetryMsg>>,
-    /// Each agent's newest state (poll or query) and when it arrived: shared, so a
-    /// request serves it without copying the vectors.
-    views: BTreeMap<usize, (Arc<AgentView>, Instant)>,
+    /// Each agent's newest state (poll or query) and when it arrived.
+    views: BTreeMap<usize, (Arc<AgentState>, Instant)>,
     /// `(rms, max, round)` of the last state poll.
     network_disagreement: Option<(f64, f64, u64)>,
     telemetry_received: u64,
@@ -52,6 +52,23 @@ struct Live {
     /// Poll counter at the last sample (a new poll adds a disagreement point).
     last_sampled_poll: u64,
     polls: u64,
+}
+
+/// An agent's state as it arrived, and as `GET /api/v1/agents/{id}` serves it: serialised
+/// once on arrival and shared, so a request copies no vector and writes no JSON.
+#[derive(Debug)]
+pub struct AgentState {
+    /// The decoded state.
+    pub view: AgentView,
+    /// `view` as JSON.
+    pub json: Bytes,
+}
+
+impl AgentState {
+    fn new(view: AgentView) -> Arc<Self> {
+        let json = Bytes::from(protocol::encode(&view));
+        Arc::new(Self { view, json })
+    }
 }
 
 /// The live picture of one run.
@@ -267,17 +284,20 @@ impl Hub {
     /// The answers of one state poll (decoded: ids, dimensions and numbers checked);
     /// computes the network disagreement over the fresh states of live agents.
     pub fn on_poll(&self, views: Vec<AgentView>) {
+        for v in &views {
+            debug_assert!(v.id < self.n() && v.w.len() == self.model.k, "decoded");
+        }
+        let states: Vec<Arc<AgentState>> = views.into_iter().map(AgentState::new).collect();
         let now = Instant::now();
         let mut l = self.live();
-        for v in views {
-            debug_assert!(v.id < self.n() && v.w.len() == self.model.k, "decoded");
-            l.views.insert(v.id, (Arc::new(v), now));
+        for s in states {
+            l.views.insert(s.view.id, (s, now));
         }
         let fresh: Vec<(DVector<f64>, u64)> = l
             .views
             .values()
-            .filter(|(v, at)| now.duration_since(*at) < FRESH_STATE && l.alive.contains(&v.id))
-            .map(|(v, _)| (DVector::from_column_slice(&v.w), v.round))
+            .filter(|(s, at)| now.duration_since(*at) < FRESH_STATE && l.alive.contains(&s.view.id))
+            .map(|(s, _)| (DVector::from_column_slice(&s.view.w), s.view.round))
             .collect();
         if !fresh.is_empty() {
             let ws: Vec<&DVector<f64>> = fresh.iter().map(|(w, _)| w).collect();
@@ -290,20 +310,20 @@ impl Hub {
 
     /// One agent's state answered a query (decoded); it is the newest state of that agent
     /// (a poll's network disagreement is not recomputed from one answer).
-    pub fn on_state(&self, view: AgentView) -> Arc<AgentView> {
+    pub fn on_state(&self, view: AgentView) -> Arc<AgentState> {
         debug_assert!(
             view.id < self.n() && view.w.len() == self.model.k,
             "decoded"
         );
-        let view = Arc::new(view);
+        let state = AgentState::new(view);
         self.live()
             .views
-            .insert(view.id, (view.clone(), Instant::now()));
-        view
+            .insert(state.view.id, (state.clone(), Instant::now()));
+        state
     }
 
     /// Agent `i`'s newest state and how long ago it arrived.
-    pub fn state(&self, i: usize) -> Option<(Arc<AgentView>, Duration)> {
+    pub fn state(&self, i: usize) -> Option<(Arc<AgentState>, Duration)> {
         self.live()
             .views
             .get(&i)
@@ -356,12 +376,12 @@ impl Hub {
                     td_error: t.map(|(m, _)| m.td_error),
                     disagreement: t.map(|(m, _)| m.disagreement),
                     q_probe: t.map(|(m, _)| m.q_probe),
-                    gossip_sent: v.map(|(s, _)| s.counters.gossip_sent),
-                    gossip_received: v.map(|(s, _)| s.counters.gossip_received),
+                    gossip_sent: v.map(|(s, _)| s.view.counters.gossip_sent),
+                    gossip_received: v.map(|(s, _)| s.view.counters.gossip_received),
                     rejected: v
-                        .map(|(s, _)| s.counters.rejected.clone())
+                        .map(|(s, _)| s.view.counters.rejected.clone())
                         .unwrap_or_default(),
-                    checkpoint_round: v.and_then(|(s, _)| s.checkpoint_round),
+                    checkpoint_round: v.and_then(|(s, _)| s.view.checkpoint_round),
                     state_age_s: v.map(|(_, at)| at.elapsed().as_secs_f64()),
                 }
             })
@@ -511,7 +531,7 @@ fn heard_edges(picked: &[&TelemetryMsg]) -> Vec<Edge> {
 /// What `/metrics` renders, copied out of the lock.
 pub(crate) struct MetricsSnapshot {
     pub telemetry: Vec<TelemetryMsg>,
-    pub views: Vec<Arc<AgentView>>,
+    pub views: Vec<Arc<AgentState>>,
     pub alive: BTreeSet<usize>,
     pub telemetry_received: u64,
     pub network_disagreement: Option<(f64, f64, u64)>,

@@ -168,13 +168,13 @@ fn polled_series(reg: &mut Registry, snap: &MetricsSnapshot) {
         let family = FCounter::default();
         for v in &snap.views {
             family
-                .get_or_create(&agent(v.id))
-                .inc_by(value(&v.counters));
+                .get_or_create(&agent(v.view.id))
+                .inc_by(value(&v.view.counters));
         }
         reg.register(name, help, family);
     }
     let rejected = FCounter::default();
-    for v in &snap.views {
+    for v in snap.views.iter().map(|s| &s.view) {
         for reason in protocol::Reject::ALL {
             let c = v.counters.rejected.get(reason.as_str()).copied();
             let mut labels = agent(v.id);

@@ -15,10 +15,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
-use protocol::AgentView;
 use tokio::sync::{Mutex, Semaphore};
 
-use crate::hub::Hub;
+use crate::hub::{AgentState, Hub};
 use crate::peers::{PeerError, Peers};
 
 /// An agent's state up to this old is served without asking the agent again.
@@ -30,7 +29,7 @@ pub const MAX_INFLIGHT_QUERIES: usize = 4;
 #[derive(Clone, Debug)]
 pub struct Served {
     /// The agent's state.
-    pub view: Arc<AgentView>,
+    pub state: Arc<AgentState>,
     /// Time since the agent answered.
     pub age: Duration,
 }
@@ -127,8 +126,8 @@ impl StateQueries {
     }
 
     fn fresh(&self, hub: &Hub, i: usize) -> Option<Served> {
-        let (view, age) = hub.state(i)?;
-        (age < self.max_age).then_some(Served { view, age })
+        let (state, age) = hub.state(i)?;
+        (age < self.max_age).then_some(Served { state, age })
     }
 
     /// Agent `i`'s state (`i < n`), at most `max_age` old.
@@ -161,7 +160,7 @@ impl StateQueries {
             Ok(view) => {
                 *last_failure = None;
                 Ok(Served {
-                    view: hub.on_state(view),
+                    state: hub.on_state(view),
                     age: Duration::ZERO,
                 })
             }

@@ -470,6 +470,7 @@ async fn a_young_state_is_served_with_its_age_and_an_old_one_is_asked_again() {
     assert_eq!((s, held.asked()), (StatusCode::OK, 1));
     assert_eq!(again, first);
     assert!(age_ms(&headers) <= HOUR.as_millis() as u64);
+    assert_eq!(headers[header::CONTENT_TYPE], "application/json");
     // The poll's states count as young too.
     st.hub.on_poll(vec![view(3, st.hub.k(), 99)]);
     let (_, _, polled) = respond(&st, get("/api/v1/agents/3")).await;
