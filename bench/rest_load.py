@@ -123,9 +123,20 @@ class Client(threading.Thread):
         conn.close()
 
 
-def measure(kind, args, ports):
+def cpu_seconds(pid):
+    """User + system CPU time of process `pid` so far, seconds (Linux /proc)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
+def measure(kind, args, ports, pid):
     """One phase: load of `kind` for a settle time plus `args.phase_s`; the rounds/s of the
-    plant and the requests/s answered over the measured window."""
+    plant, the requests/s answered and the CPU the run's process used (in cores) over the
+    measured window."""
     stop = threading.Event()
     clients = []
     if kind != "none":
@@ -142,6 +153,7 @@ def measure(kind, args, ports):
     try:
         time.sleep(args.settle_s)
         before = get_json(ports["plant_http"], "/state")
+        cpu0 = cpu_seconds(pid)
         t0 = time.monotonic()
         for cl in clients:
             cl.counting = True
@@ -149,6 +161,7 @@ def measure(kind, args, ports):
         for cl in clients:
             cl.counting = False
         t1 = time.monotonic()
+        cpu1 = cpu_seconds(pid)
         after = get_json(ports["plant_http"], "/state")
     finally:
         stop.set()
@@ -163,8 +176,26 @@ def measure(kind, args, ports):
         "rounds": after["round"] - before["round"],
         "rounds_per_second": (after["round"] - before["round"]) / window,
         "requests_per_second": sum(c.ok for c in clients) / window,
+        "run_cpu_cores": (cpu1 - cpu0) / window,
         "errors": sum(c.errors for c in clients),
     }
+
+
+def dashboard_counters(port):
+    """The dashboard's state-request counters from its /metrics (name -> value)."""
+    try:
+        c = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+        c.request("GET", "/metrics")
+        text = c.getresponse().read().decode()
+        c.close()
+    except (OSError, http.client.HTTPException):
+        return {}
+    out = {}
+    for line in text.splitlines():
+        if line.startswith("netmarl_dashboard_state_"):
+            name, _, value = line.rpartition(" ")
+            out[name] = float(value)
+    return out
 
 
 def start_run(args, tmp):
@@ -206,6 +237,8 @@ def summarise(rows):
         out[k] = {
             "phases": len(by[k]),
             "requests_per_second": mean([r["requests_per_second"] for r in by[k]]),
+            "run_cpu_cores": mean([r["run_cpu_cores"] for r in by[k]]),
+            "rounds_per_second_each": [round(r["rounds_per_second"], 1) for r in by[k]],
             "errors": sum(r["errors"] for r in by[k]),
             "rounds_per_second": rps,
             "ratio_to_no_load": rps / base if base > 0 else float("nan"),
@@ -244,11 +277,13 @@ def main():
         for r in range(args.repeats):
             order = KINDS[r % 3:] + KINDS[:r % 3]
             for kind in order:
-                row = measure(kind, args, ports)
+                row = measure(kind, args, ports, proc.pid)
                 row["repeat"] = r
                 rows.append(row)
                 print(f"  repeat {r} {kind:9} {row['rounds_per_second']:8.1f} rounds/s "
-                      f"{row['requests_per_second']:8.1f} req/s  {row['errors']} errors", flush=True)
+                      f"{row['requests_per_second']:8.1f} req/s  {row['run_cpu_cores']:5.2f} cores  "
+                      f"{row['errors']} errors", flush=True)
+        counters = dashboard_counters(ports["dashboard"])
     finally:
         code = stop_run(proc)
     with open(os.path.join(tmp, "up.log"), "rb") as f:
@@ -257,15 +292,18 @@ def main():
     summary = summarise(rows)
     print(f"\nnetmarl up --n {args.n}, {args.clients} clients at {args.rate:g} req/s target, "
           f"{args.repeats} x {args.phase_s:g} s per kind")
-    print(f"{'load':10} {'req/s':>9} {'rounds/s':>10} {'ratio':>7}")
+    print(f"{'load':10} {'req/s':>9} {'rounds/s':>10} {'ratio':>7} {'run cpu':>8}  rounds/s of each phase")
     for k in KINDS:
         s = summary[k]
         print(f"{k:10} {s['requests_per_second']:9.1f} {s['rounds_per_second']:10.1f} "
-              f"{s['ratio_to_no_load']:7.2f}")
+              f"{s['ratio_to_no_load']:7.2f} {s['run_cpu_cores']:8.2f}  {s['rounds_per_second_each']}")
+    if counters:
+        print("\ndashboard: " + ", ".join(f"{k} {v:g}" for k, v in counters.items()))
     print(f"\nup exited {code}; {len(noisy)} ERROR/WARN lines in its log ({tmp}/up.log)")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"command": cmd, "args": vars(args), "phases": rows, "summary": summary,
+                       "dashboard_counters": counters,
                        "exit_code": code, "error_or_warn_lines": noisy[:20]}, f, indent=2)
         print(f"wrote {args.json}")
 
