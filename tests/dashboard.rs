@@ -342,7 +342,7 @@ fn the_dashboard_reports_what_the_agents_report_and_keeps_history_across_a_resta
     assert!(st.success(), "up exited with {st}\n{}", logs());
 }
 
-/// 7. The stamp of the history says another seed: the dashboard refuses in one line
+/// Step 7: the stamp of the history says another seed: the dashboard refuses in one line
 /// naming the directory and `--fresh`, and touches nothing; with `--fresh` it discards
 /// the old curves (whose last round is `old_last`), records anew, and stops without an
 /// ERROR or WARN line.

@@ -2,9 +2,8 @@
 //! is registered through `utoipa_axum::routes!`, so the OpenAPI document at
 //! `/api/v1/openapi.json` lists exactly the routes the router serves.
 //!
-//! The axum state is [`AppState`]: the picture ([`Hub`]) and the I/O handles ([`Io`]:
-//! history, token, peers and the state-query machinery), so the router runs in tests on
-//! a hand-fed hub and a fake [`Peers`].
+//! The axum state is [`AppState`] (`app.rs`): the picture and the I/O handles, so the
+//! router runs in tests on a hand-fed hub and a fake [`Peers`](crate::peers::Peers).
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -23,10 +22,10 @@ use utoipa::{IntoParams, Modify, OpenApi, ToSchema};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
+pub use crate::app::{AppState, Io};
 use crate::db::History;
-use crate::hub::{AgentRow, Hub, RunStatus, TopologyView, series_catalogue};
-use crate::peers::{PeerError, Peers};
-use crate::states::StateQueries;
+use crate::hub::{AgentRow, RunStatus, TopologyView, series_catalogue};
+use crate::peers::PeerError;
 
 /// Largest request body accepted, bytes (larger: 413).
 pub const BODY_LIMIT: usize = 16 * 1024;
@@ -36,70 +35,6 @@ pub const REQUEST_TIMEOUT: Duration = Duration::from_secs(10);
 pub const MAX_POINTS: u64 = 2000;
 /// The header with the age of a served agent state in milliseconds (`Age` has seconds).
 pub const AGE_MS: &str = "x-netmarl-age-ms";
-
-/// The dashboard's I/O handles: what the handlers reach outside the picture.
-pub struct Io {
-    /// The history database (none: `/api/v1/history` answers 503).
-    pub(crate) history: Option<History>,
-    /// The bearer token of the mutating endpoints (none: they answer 401).
-    token: Option<String>,
-    /// The run's peers (zenoh, or a test's fake).
-    peers: Arc<dyn Peers>,
-    /// Single-flight, age-bounded agent state queries over `peers`.
-    states: StateQueries,
-}
-
-impl Io {
-    /// The handles of a run with `n` agents.
-    pub fn new(
-        n: usize,
-        peers: Arc<dyn Peers>,
-        history: Option<History>,
-        token: Option<String>,
-    ) -> Self {
-        Self {
-            history,
-            token: token.filter(|t| !t.is_empty()),
-            states: StateQueries::new(n, peers.clone()),
-            peers,
-        }
-    }
-
-    /// The same, serving agent states up to `max_age` old (tests: zero, or an hour).
-    pub fn with_max_state_age(mut self, max_age: Duration) -> Self {
-        self.states = self.states.with_max_age(max_age);
-        self
-    }
-
-    /// The history database, if any.
-    pub fn history(&self) -> Option<&History> {
-        self.history.as_ref()
-    }
-
-    /// The state-query machinery.
-    pub fn states(&self) -> &StateQueries {
-        &self.states
-    }
-}
-
-/// The axum state: the picture and the I/O handles.
-#[derive(Clone)]
-pub struct AppState {
-    /// The live picture.
-    pub hub: Arc<Hub>,
-    /// The I/O handles.
-    pub io: Arc<Io>,
-}
-
-impl AppState {
-    /// The state of `hub` served with `io`.
-    pub fn new(hub: Arc<Hub>, io: Io) -> Self {
-        Self {
-            hub,
-            io: Arc::new(io),
-        }
-    }
-}
 
 /// A JSON error body: `{"error": "..."}`.
 #[derive(Debug, Serialize, ToSchema)]

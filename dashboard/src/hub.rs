@@ -2,7 +2,7 @@
 //! status, liveliness, state polls and queries) and read by the HTTP handlers.
 //!
 //! **Invariant: the hub holds the picture only.** No session, no database, no token, no
-//! query machinery: those are the runtime's ([`crate::api::Io`]). Tests feed it decoded
+//! query machinery: those are the runtime's ([`crate::app::Io`]). Tests feed it decoded
 //! messages directly.
 
 use std::collections::{BTreeMap, BTreeSet, VecDeque};

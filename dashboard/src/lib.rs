@@ -29,6 +29,7 @@ use thiserror::Error;
 use tracing::info;
 
 pub mod api;
+pub mod app;
 pub mod db;
 pub mod hub;
 mod metrics;
@@ -36,7 +37,8 @@ pub mod peers;
 pub mod states;
 mod tasks;
 
-pub use api::{AppState, Io, router};
+pub use api::router;
+pub use app::{AppState, Io};
 pub use hub::Hub;
 
 /// How to run the dashboard.

@@ -9,7 +9,7 @@ use prometheus_client::registry::Registry;
 use protocol::TelemetryMsg;
 use runtime::metrics::{counter, gauge_f64};
 
-use crate::api::Io;
+use crate::app::Io;
 use crate::hub::{Hub, MetricsSnapshot};
 
 type Labels = Vec<(String, String)>;

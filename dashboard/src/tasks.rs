@@ -10,7 +10,7 @@ use tokio::task::JoinHandle;
 use tokio::time::MissedTickBehavior;
 use tracing::warn;
 
-use crate::api::Io;
+use crate::app::Io;
 use crate::hub::Hub;
 use crate::peers::ZenohPeers;
 
@@ -78,12 +78,12 @@ async fn poll_states(
 ) {
     let mut tick = interval(every);
     loop {
+        // A poll in flight is never cut short: dropping its reply channel while agents
+        // still answer makes zenoh log an ERROR per late reply, and the poll is bounded
+        // by its query timeout anyway.
         let polled = tokio::select! {
             () = stopping(&mut stop) => return,
-            _ = tick.tick() => tokio::select! {
-                () = stopping(&mut stop) => return,
-                p = peers.poll() => p,
-            },
+            _ = tick.tick() => peers.poll().await,
         };
         match polled {
             Ok(views) => hub.on_poll(views),

@@ -24,7 +24,7 @@ use thiserror::Error;
 pub enum DataDirError {
     /// The directory holds this role's files of another run.
     #[error(
-        "{} holds {role} state of another run ({differs}); pass --fresh to discard it, or use another --data-dir",
+        "{} holds {role} state of another run ({differs}); pass --fresh to discard it, or use another directory",
         dir.display()
     )]
     OtherRun {

@@ -18,6 +18,9 @@
 //! **Invariant: nothing here computes the algorithm or a round.** Round logic lives in the
 //! cores, which never see this crate's handles.
 
+// Every function within clippy.toml's 80 lines: long ones hide logic.
+#![warn(clippy::too_many_lines)]
+
 pub mod data_dir;
 mod drive;
 mod error;
