@@ -1,8 +1,11 @@
 //! One rule for every role's data directory.
 //!
-//! A role (`plant`, `agent-<i>`, `dashboard`) owns the files of the directory whose names
-//! start with `<role>.` (`plant.ckpt`, `agent-3.ckpt.prev`, `dashboard.sqlite-wal`, ...)
-//! and stamps them with the run they belong to in `<role>.spec.json`: the run id and the
+//! A role (`plant`, `agent-<i>`) owns its checkpoint files in the directory, those whose
+//! names start with `<role>.ckpt` (`plant.ckpt`, `agent-3.ckpt.prev`, ...; the dashboard
+//! owns its history file and companions, [`claim_file`]), and stamps them with the run
+//! they belong to in `<role>.spec.json`. Other files are nobody's: a user's `plant.log`
+//! beside the checkpoints is neither refused nor removed (a first version owned every
+//! `<role>.*` file and refused a directory holding the benchmark's own logs). The stamp is the run id and the
 //! algorithm's configuration (N, seed, presets, stepsizes, topology). Deadlines, pacing
 //! and the checkpoint interval may change between restarts; anything else means the
 //! files are another run's, and resuming them would be silently wrong. So [`claim`]:
@@ -92,9 +95,9 @@ pub fn stamp_path(dir: &Path, role: &str) -> PathBuf {
     dir.join(format!("{role}.spec.json"))
 }
 
-/// The files of `role` in `dir` (names starting with `<role>.`).
+/// The checkpoint files of `role` in `dir` (names starting with `<role>.ckpt`).
 pub fn role_files(dir: &Path, role: &str) -> Result<Vec<PathBuf>, DataDirError> {
-    files_with_prefix(dir, &format!("{role}."))
+    files_with_prefix(dir, &format!("{role}.ckpt"))
 }
 
 /// The files in `dir` whose names start with `prefix`, sorted.
@@ -322,7 +325,23 @@ mod tests {
         let other = tempfile::tempdir().unwrap();
         std::fs::write(other.path().join("agent-10.ckpt"), b"x").unwrap();
         claim(other.path(), "agent-1", &spec(3, 1), false).unwrap();
-        assert_eq!(role_files(other.path(), "agent-1").unwrap().len(), 1);
+        assert!(role_files(other.path(), "agent-1").unwrap().is_empty());
+        assert!(stamp_path(other.path(), "agent-1").is_file());
+    }
+
+    #[test]
+    fn a_log_beside_the_checkpoints_is_nobodys() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        std::fs::write(d.join("plant.log"), b"a user's log").unwrap();
+        claim(d, "plant", &spec(3, 1), false).unwrap();
+        std::fs::write(d.join("plant.ckpt"), b"x").unwrap();
+        claim(d, "plant", &spec(4, 1), true).unwrap();
+        assert!(
+            d.join("plant.log").is_file(),
+            "--fresh removes checkpoints, not logs"
+        );
+        assert!(!d.join("plant.ckpt").exists());
     }
 
     #[test]
