@@ -27,7 +27,7 @@ if [ "$SECURE" = 1 ]; then
   FILE="generated/docker-compose.secure.n$N.yml"
   ./compose.py --n "$N" --port "$PORT" --secure --out "$FILE"
   # Fresh credentials for every deployment; the CA key is never written.
-  ../target/static/x86_64-unknown-linux-gnu/release/netmarl keys --agents "$N" \
+  ../target/release/netmarl keys --agents "$N" \
     --out generated/keys --mount /keys --force
 else
   case "$N" in

@@ -625,7 +625,7 @@ def main():
     ap.add_argument("--checkpoint-every", type=int, default=20)
     ap.add_argument("--topology", default="full")
     ap.add_argument("--only", default="", help="comma-separated scenarios (baseline always runs)")
-    ap.add_argument("--bin", default="target/static/x86_64-unknown-linux-gnu/release/netmarl",
+    ap.add_argument("--bin", default="target/release/netmarl",
                     help="netmarl binary for the fault-free reference (default: the image's)")
     ap.add_argument("--tolerance", type=float, default=0.1, help="allowed |reward - fault-free reward|")
     ap.add_argument("--json", default="docs/chaos-report.json")
