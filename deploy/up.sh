@@ -2,19 +2,25 @@
 # Brings the compose deployment up: builds netmarl:local (deploy/build-image.sh),
 # writes the compose file for N agents (default 8) and a dashboard token, starts the
 # stack and waits until the dashboard reports every agent alive and the run advancing.
-# Usage: deploy/up.sh [N] [--secure]   (deploy/down.sh [N] [--secure] removes it, volumes
-# included). --secure: a fresh key set (netmarl keys) in generated/keys, QUIC endpoints,
+# Usage: deploy/up.sh [N] [--secure] [--period-ms P]   (deploy/down.sh [N] [--secure]
+# removes it, volumes included). --period-ms P: the plant ticks every P ms (clock mode). --secure: a fresh key set (netmarl keys) in generated/keys, QUIC endpoints,
 # every service on its role's config (mutual TLS, user/password, default-deny ACL).
 set -euo pipefail
 cd "$(dirname "$0")"
 N=8
 SECURE=0
-for arg in "$@"; do
-  case "$arg" in
+PERIOD=0
+USAGE="usage: deploy/up.sh [N] [--secure] [--period-ms P]"
+while [ $# -gt 0 ]; do
+  case "$1" in
     --secure) SECURE=1 ;;
-    ''|*[!0-9]*) echo "usage: deploy/up.sh [N] [--secure]" >&2; exit 2 ;;
-    *) N="$arg" ;;
+    --period-ms)
+      [ $# -ge 2 ] && [ -n "$2" ] && [ -z "${2//[0-9]/}" ] || { echo "$USAGE" >&2; exit 2; }
+      PERIOD="$2"; shift ;;
+    ''|*[!0-9]*) echo "$USAGE" >&2; exit 2 ;;
+    *) N="$1" ;;
   esac
+  shift
 done
 PROJECT="${NETMARL_PROJECT:-netmarl}"
 PORT="${NETMARL_DASHBOARD_PORT:-18000}"
@@ -29,6 +35,9 @@ if [ "$SECURE" = 1 ]; then
   # Fresh credentials for every deployment; the CA key is never written.
   ../target/release/netmarl keys --agents "$N" \
     --out generated/keys --mount /keys --force
+elif [ "$PERIOD" != 0 ]; then
+  FILE="generated/docker-compose.clock$PERIOD.n$N.yml"
+  ./compose.py --n "$N" --port "$PORT" --period-ms "$PERIOD" --out "$FILE"
 else
   case "$N" in
     8) FILE=docker-compose.yml ;;
@@ -42,7 +51,7 @@ if [ ! -s generated/dashboard.token ]; then
   head -c 16 /dev/urandom | od -An -tx1 | tr -d ' \n' > generated/dashboard.token
 fi
 printf 'NETMARL_DASHBOARD_TOKEN=%s\n' "$(cat generated/dashboard.token)" > generated/env
-echo "up: $FILE (project $PROJECT, N = $N$([ "$SECURE" = 1 ] && echo ', secure'))"
+echo "up: $FILE (project $PROJECT, N = $N$([ "$SECURE" = 1 ] && echo ', secure')$([ "$PERIOD" != 0 ] && echo ", clock $PERIOD ms"))"
 docker-compose -p "$PROJECT" -f "$FILE" --env-file generated/env up -d --remove-orphans
 echo "up: waiting for the dashboard to see $N agents alive and the run advancing"
 python3 - "$PORT" "$N" <<'PY'

@@ -33,6 +33,42 @@ pub struct NetArgs {
     /// Link lease in ms (failure detection time); use one value everywhere.
     #[arg(long, default_value_t = 1000)]
     lease_ms: u64,
+    /// Per-round messages on a best-effort companion link (a `udp/` one beside each
+    /// `tcp/H:P` endpoint, same port; QUIC datagrams on `quic/`); `off`: every message
+    /// on the reliable link.
+    #[arg(long, value_enum, default_value_t = Lane::On, env = "NETMARL_LOSSY_LANE")]
+    lossy_lane: Lane,
+}
+
+/// `--lossy-lane`: whether per-round messages get a best-effort link of their own
+/// (`protocol::net::lane_endpoints`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Lane {
+    /// A best-effort companion beside every reliable link.
+    On,
+    /// Reliable links only.
+    Off,
+}
+
+impl Lane {
+    /// Whether the lane is on.
+    pub fn on(self) -> bool {
+        self == Lane::On
+    }
+
+    /// The flag value (`on`, `off`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Lane::On => "on",
+            Lane::Off => "off",
+        }
+    }
+}
+
+impl std::fmt::Display for Lane {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
 }
 
 impl NetArgs {
@@ -44,6 +80,7 @@ impl NetArgs {
             scouting: self.scouting,
             config_file: self.zenoh_config.clone(),
             lease_ms: self.lease_ms,
+            lossy_lane: self.lossy_lane.on(),
         }
     }
 }
@@ -101,15 +138,21 @@ pub struct SpecArgs {
     /// Projection box of θ: every coordinate is clipped to [-theta_max, theta_max].
     #[arg(long, default_value_t = RunConfig::default().theta_max)]
     theta_max: f64,
-    /// Gossip deadline per round, ms.
+    /// Longest wait for a neighbour's gossip per round, ms.
     #[arg(long, default_value_t = Timing::default().gossip_deadline_ms)]
     gossip_deadline_ms: u64,
-    /// Action deadline per round, ms (a missing action reads 0).
+    /// Longest wait of the plant for an agent's action per round, ms (barrier rounds; a
+    /// missing action is held).
     #[arg(long, default_value_t = Timing::default().action_deadline_ms)]
     action_deadline_ms: u64,
-    /// Fixed control period in ms; 0 = as fast as the barrier allows.
+    /// Plant clock period in ms: the plant ticks every P ms whatever arrives (a field
+    /// plant); 0 = barrier rounds, as fast as the agents answer (training).
     #[arg(long, default_value_t = 0)]
     period_ms: u64,
+    /// Waits: adaptive (each peer is waited for as long as its recent delays justify,
+    /// capped by the deadlines above) or fixed (always the full deadline).
+    #[arg(long, default_value_t = Timing::default().deadlines)]
+    deadlines: protocol::Deadlines,
     /// How long the plant waits for every agent before round 0, ms.
     #[arg(long, default_value_t = Timing::default().start_timeout_ms)]
     start_timeout_ms: u64,
@@ -145,7 +188,7 @@ impl SpecArgs {
 
     /// These flags as command-line arguments (to start a `netmarl plant` with them).
     pub fn to_args(&self) -> Vec<String> {
-        let pairs: [(&str, String); 20] = [
+        let pairs: [(&str, String); 21] = [
             ("--run", self.run.clone()),
             ("--n", self.n.to_string()),
             ("--seed", self.seed.to_string()),
@@ -164,6 +207,7 @@ impl SpecArgs {
             ("--gossip-deadline-ms", self.gossip_deadline_ms.to_string()),
             ("--action-deadline-ms", self.action_deadline_ms.to_string()),
             ("--period-ms", self.period_ms.to_string()),
+            ("--deadlines", self.deadlines.to_string()),
             ("--start-timeout-ms", self.start_timeout_ms.to_string()),
             ("--checkpoint-every", self.checkpoint_every.to_string()),
         ];
@@ -217,6 +261,7 @@ impl SpecArgs {
                 action_deadline_ms: self.action_deadline_ms,
                 period_ms: self.period_ms,
                 start_timeout_ms: self.start_timeout_ms,
+                deadlines: self.deadlines,
             },
             checkpoint_every: self.checkpoint_every,
         })

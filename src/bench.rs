@@ -21,7 +21,7 @@ use clap::Args;
 use protocol::NetOptions;
 use protocol::zenoh::{self, Wait};
 
-use crate::args::SpecArgs;
+use crate::args::{Lane, SpecArgs};
 use crate::up::{EmbeddedRun, Layout, Sessions, run_embedded};
 
 /// Arguments of `netmarl bench-net`.
@@ -59,10 +59,17 @@ pub struct BenchNetArgs {
     /// First zenoh port used.
     #[arg(long, default_value_t = 27447)]
     base_port: u16,
+    /// The lossy lane of every networked run (`--lossy-lane`), each value a run of its
+    /// own, back to back per N: `on,off` measures them side by side. The shared session
+    /// delivers in-process and runs once whatever this says.
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "on")]
+    lanes: Vec<Lane>,
 }
 
 struct Row {
     mode: String,
+    /// `on`, `off`, or `-` where no link is involved (one shared session).
+    lane: &'static str,
     n: usize,
     rounds: u64,
     rps: f64,
@@ -139,6 +146,7 @@ fn row(mode: &str, n: usize, plant: &env_sim::PlantView, agents: &[protocol::Age
     };
     Row {
         mode: mode.to_owned(),
+        lane: "-",
         n,
         rounds: plant.rounds_run,
         rps: plant.rounds_run as f64 / plant.elapsed_s.max(1e-9),
@@ -220,6 +228,7 @@ async fn zenoh_floor(port: u16, pings: usize) -> Result<(f64, f64)> {
 
 fn processes_run(n: usize, rounds: u64, l: &Layout, dir: &std::path::Path) -> Result<Row> {
     let exe = std::env::current_exe()?;
+    let lane = if l.lossy_lane { "on" } else { "off" };
     let out = |name: &str| std::fs::File::create(dir.join(name));
     let mut agents = Vec::new();
     for i in 0..n {
@@ -236,6 +245,7 @@ fn processes_run(n: usize, rounds: u64, l: &Layout, dir: &std::path::Path) -> Re
         for e in &l.agent_connect[i] {
             c.args(["--connect", e]);
         }
+        c.args(["--lossy-lane", lane]);
         c.arg("--data-dir")
             .arg(dir)
             .stdout(out(&format!("agent{i}.out"))?)
@@ -255,6 +265,8 @@ fn processes_run(n: usize, rounds: u64, l: &Layout, dir: &std::path::Path) -> Re
             "120000",
             "--listen",
             &l.plant_listen,
+            "--lossy-lane",
+            lane,
         ])
         .arg("--data-dir")
         .arg(dir)
@@ -289,6 +301,7 @@ fn processes_run(n: usize, rounds: u64, l: &Layout, dir: &std::path::Path) -> Re
         .map(|i| Ok(serde_json::from_str(&last(&format!("agent{i}.out"))?)?))
         .collect::<Result<_>>()?;
     let mut r = row("multi-process", n, &plant, &views);
+    r.lane = lane;
     r.rss_mb = rss.iter().sum::<f64>() / n as f64;
     r.rss_upper_mb = rss.iter().copied().fold(0.0, f64::max);
     Ok(r)
@@ -305,6 +318,11 @@ fn embedded_row(
     rounds: u64,
 ) -> Result<Row> {
     let n = spec.config.n;
+    let lane = match sessions {
+        Sessions::Shared => "-",
+        Sessions::PerRole if layout.lossy_lane => "on",
+        Sessions::PerRole => "off",
+    };
     let before = proc_mem_mb("self", "VmRSS:");
     let sampler = RssSampler::start();
     let run = EmbeddedRun {
@@ -322,6 +340,7 @@ fn embedded_row(
     let plant = outcome.plant?;
     let agents: Vec<_> = outcome.agents.into_iter().collect::<Result<_>>()?;
     let mut r = row(mode, n, &plant, &agents);
+    r.lane = lane;
     r.rss_mb = (peak - before).max(0.0) / n as f64;
     r.rss_upper_mb = peak / n as f64;
     Ok(r)
@@ -339,17 +358,33 @@ pub fn run(args: BenchNetArgs) -> Result<ExitCode> {
     let mut rows = embedded_rows(&rt, &args)?;
     rows.extend(secure_rows(&rt, &args)?);
     for &n in args.processes_n.iter().filter(|&&n| n > 0) {
-        let l = Layout::loopback(n, args.base_port + 500, args.base_port + 3000)?;
-        let dir = scratch_dir(&format!("p{n}"))?;
-        rows.push(processes_run(n, args.rounds, &l, &dir)?);
-        let _ = std::fs::remove_dir_all(&dir);
-        eprintln!("multi-process N = {n}: done");
+        for (k, lane) in args.lanes.iter().enumerate() {
+            // Ports of their own per lane: a closed UDP or QUIC socket may linger.
+            let l = Layout::loopback(
+                n,
+                lane_port(args.base_port + 500, k)?,
+                args.base_port + 3000,
+            )?
+            .lossy_lane(lane.on());
+            let dir = scratch_dir(&format!("p{n}"))?;
+            rows.push(processes_run(n, args.rounds, &l, &dir)?);
+            let _ = std::fs::remove_dir_all(&dir);
+            eprintln!("multi-process N = {n}, lane {lane}: done");
+        }
     }
     print_tables(&rows, p50 / 2.0);
     Ok(ExitCode::SUCCESS)
 }
 
-/// The plain embedded runs: every N of `--n` in every session layout of `--sessions`.
+/// The first zenoh port of the `k`-th lane's runs from `base` (250 ports apart).
+fn lane_port(base: u16, k: usize) -> Result<u16> {
+    u16::try_from(usize::from(base) + 250 * k)
+        .ok()
+        .context("--base-port too high for this many --lanes")
+}
+
+/// The plain embedded runs: every N of `--n` in every session layout of `--sessions`,
+/// the per-role ones once per lane of `--lanes`.
 fn embedded_rows(rt: &tokio::runtime::Runtime, args: &BenchNetArgs) -> Result<Vec<Row>> {
     let mut rows = Vec::new();
     for &n in &args.n {
@@ -361,24 +396,31 @@ fn embedded_rows(rt: &tokio::runtime::Runtime, args: &BenchNetArgs) -> Result<Ve
                 );
                 continue;
             }
-            let spec = spec_for(n)?;
-            let l = Layout::loopback(n, args.base_port + 10, args.base_port + 2000)?;
-            let dir = scratch_dir(&format!("e{n}"))?;
             let mode = match sessions {
                 Sessions::PerRole => "embedded, session per role",
                 Sessions::Shared => "embedded, one shared session",
             };
-            rows.push(embedded_row(
-                rt,
-                mode,
-                spec,
-                sessions,
-                l,
-                &dir,
-                args.rounds,
-            )?);
-            let _ = std::fs::remove_dir_all(&dir);
-            eprintln!("{mode}, N = {n}: done");
+            let lanes = match sessions {
+                Sessions::PerRole => args.lanes.clone(),
+                Sessions::Shared => vec![Lane::On],
+            };
+            for (k, lane) in lanes.into_iter().enumerate() {
+                let spec = spec_for(n)?;
+                let base = lane_port(args.base_port + 10, k)?;
+                let l = Layout::loopback(n, base, args.base_port + 2000)?.lossy_lane(lane.on());
+                let dir = scratch_dir(&format!("e{n}"))?;
+                rows.push(embedded_row(
+                    rt,
+                    mode,
+                    spec,
+                    sessions,
+                    l,
+                    &dir,
+                    args.rounds,
+                )?);
+                let _ = std::fs::remove_dir_all(&dir);
+                eprintln!("{mode}, N = {n}, lane {lane}: done");
+            }
         }
     }
     Ok(rows)
@@ -387,7 +429,12 @@ fn embedded_rows(rt: &tokio::runtime::Runtime, args: &BenchNetArgs) -> Result<Ve
 /// The embedded secure runs of `--secure-n`: a fresh key set and fresh UDP ports each.
 fn secure_rows(rt: &tokio::runtime::Runtime, args: &BenchNetArgs) -> Result<Vec<Row>> {
     let mut rows = Vec::new();
-    for (idx, &n) in args.secure_n.iter().filter(|&&n| n > 0).enumerate() {
+    let runs = args
+        .secure_n
+        .iter()
+        .filter(|&&n| n > 0)
+        .flat_map(|&n| args.lanes.iter().map(move |&lane| (n, lane)));
+    for (idx, (n, lane)) in runs.enumerate() {
         let spec = spec_for(n)?;
         let dir = scratch_dir(&format!("s{n}"))?;
         let keys = dir.join("keys");
@@ -404,7 +451,9 @@ fn secure_rows(rt: &tokio::runtime::Runtime, args: &BenchNetArgs) -> Result<Vec<
         let base = u16::try_from(usize::from(args.base_port) + 4000 + 150 * idx)
             .ok()
             .context("--base-port too high for the secure runs")?;
-        let l = Layout::loopback(n, base, args.base_port + 2000)?.secure(keys);
+        let l = Layout::loopback(n, base, args.base_port + 2000)?
+            .secure(keys)
+            .lossy_lane(lane.on());
         let mode = "embedded, per role, secure (QUIC + mTLS + ACL)";
         rows.push(embedded_row(
             rt,
@@ -416,7 +465,7 @@ fn secure_rows(rt: &tokio::runtime::Runtime, args: &BenchNetArgs) -> Result<Vec<
             args.rounds,
         )?);
         let _ = std::fs::remove_dir_all(&dir);
-        eprintln!("{mode}, N = {n}: done");
+        eprintln!("{mode}, N = {n}, lane {lane}: done");
     }
     Ok(rows)
 }
@@ -424,14 +473,15 @@ fn secure_rows(rt: &tokio::runtime::Runtime, args: &BenchNetArgs) -> Result<Vec<
 /// The timing table and the memory/bytes table; `floor` is the one-hop floor, ms.
 fn print_tables(rows: &[Row], floor: f64) {
     println!(
-        "\n| mode | N | rounds | rounds/s | round T (ms) | plant wait W (ms) | agent round P (ms) | gossip phase G (ms) | plant hops W−P (ms) | T / (3 × floor) |"
+        "\n| mode | lossy lane | N | rounds | rounds/s | round T (ms) | plant wait W (ms) | agent round P (ms) | gossip phase G (ms) | plant hops W−P (ms) | T / (3 × floor) |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
     for r in rows {
         let t = 1e3 / r.rps;
         println!(
-            "| {} | {} | {} | {:.0} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.1} |",
+            "| {} | {} | {} | {} | {:.0} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.1} |",
             r.mode,
+            r.lane,
             r.n,
             r.rounds,
             r.rps,
@@ -443,8 +493,10 @@ fn print_tables(rows: &[Row], floor: f64) {
             t / (3.0 * floor)
         );
     }
-    println!("\n| mode | N | RSS per agent (MB) | bound (MB) | gossip bytes per agent per round |");
-    println!("|---|---|---|---|---|");
+    println!(
+        "\n| mode | lossy lane | N | RSS per agent (MB) | bound (MB) | gossip bytes per agent per round |"
+    );
+    println!("|---|---|---|---|---|---|");
     for r in rows {
         let bound = if r.mode.starts_with("embedded") {
             "peak / N"
@@ -452,8 +504,8 @@ fn print_tables(rows: &[Row], floor: f64) {
             "max"
         };
         println!(
-            "| {} | {} | {:.2} | {:.2} ({bound}) | {:.0} |",
-            r.mode, r.n, r.rss_mb, r.rss_upper_mb, r.gossip_bytes
+            "| {} | {} | {} | {:.2} | {:.2} ({bound}) | {:.0} |",
+            r.mode, r.lane, r.n, r.rss_mb, r.rss_upper_mb, r.gossip_bytes
         );
     }
 }

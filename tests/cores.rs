@@ -53,7 +53,14 @@ enum Wire {
 struct Faults {
     /// Probability that a per-round message (Step, reward, gossip, action) is lost.
     loss: f64,
+    /// Only messages to or from this agent are lost (all, if `None`).
+    lossy: Option<usize>,
+    /// Probability that a per-round message arrives [`LATE_BY`] late instead.
+    late: f64,
 }
+
+/// How late a late message arrives: past every adaptive wait, within the fixed deadlines.
+const LATE_BY: Duration = Duration::from_millis(120);
 
 struct System {
     spec: RunSpec,
@@ -79,11 +86,15 @@ struct System {
 
 impl System {
     fn new(cfg: RunConfig, rounds: u64, faults: Faults) -> Self {
+        Self::with_timing(cfg, rounds, faults, Timing::default())
+    }
+
+    fn with_timing(cfg: RunConfig, rounds: u64, faults: Faults, timing: Timing) -> Self {
         let spec = RunSpec {
             v: PROTOCOL_VERSION,
             run: "cores".into(),
             config: cfg.clone(),
-            timing: Timing::default(),
+            timing,
             checkpoint_every: 25,
         };
         let model = Model::new(cfg.clone()).unwrap();
@@ -114,13 +125,18 @@ impl System {
         // only once they declare readiness.
         for to in 0..sys.n() {
             for agent in 0..sys.n() {
-                sys.send_agent(to, agent_daemon::Event::Alive { agent, up: true }, false);
+                sys.send_agent(
+                    Node::Plant,
+                    to,
+                    agent_daemon::Event::Alive { agent, up: true },
+                    false,
+                );
             }
         }
         for agent in 0..sys.n() {
-            sys.send_plant(PlantEvent::Alive { agent, up: true }, false);
+            sys.send_plant(Node::Plant, PlantEvent::Alive { agent, up: true }, false);
         }
-        sys.send_plant(PlantEvent::Start, false);
+        sys.send_plant(Node::Plant, PlantEvent::Start, false);
         sys
     }
 
@@ -128,23 +144,32 @@ impl System {
         self.agents.len()
     }
 
-    fn push(&mut self, to: Node, msg: Wire, droppable: bool) {
-        if droppable && self.faults.loss > 0.0 && self.rng.random_bool(self.faults.loss) {
+    /// Queues `msg` from `from` to `to`; a `droppable` (per-round) one meets the fault plan.
+    fn push(&mut self, from: Node, to: Node, msg: Wire, droppable: bool) {
+        let f = self.faults;
+        let exposed = f
+            .lossy
+            .is_none_or(|x| from == Node::Agent(x) || to == Node::Agent(x));
+        if droppable && exposed && f.loss > 0.0 && self.rng.random_bool(f.loss) {
             self.lost += 1;
             return;
+        }
+        let mut at = self.now + HOP;
+        if droppable && f.late > 0.0 && self.rng.random_bool(f.late) {
+            at += LATE_BY;
         }
         let id = self.payloads.len();
         self.payloads.push(Some(msg));
         self.seq += 1;
-        self.queue.push(Reverse((self.now + HOP, self.seq, to, id)));
+        self.queue.push(Reverse((at, self.seq, to, id)));
     }
 
-    fn send_plant(&mut self, ev: PlantEvent, droppable: bool) {
-        self.push(Node::Plant, Wire::ToPlant(ev), droppable);
+    fn send_plant(&mut self, from: Node, ev: PlantEvent, droppable: bool) {
+        self.push(from, Node::Plant, Wire::ToPlant(ev), droppable);
     }
 
-    fn send_agent(&mut self, to: usize, ev: agent_daemon::Event, droppable: bool) {
-        self.push(Node::Agent(to), Wire::ToAgent(ev), droppable);
+    fn send_agent(&mut self, from: Node, to: usize, ev: agent_daemon::Event, droppable: bool) {
+        self.push(from, Node::Agent(to), Wire::ToAgent(ev), droppable);
     }
 
     /// Carries out the plant's commands: what crosses the wire is encoded and decoded
@@ -160,13 +185,13 @@ impl System {
                     let bytes = protocol::encode_round(&msg);
                     for i in 0..self.n() {
                         let msg = wire::decode_plant(&bytes, self.n()).expect("valid plant");
-                        self.send_agent(i, agent_daemon::Event::Plant(msg), true);
+                        self.send_agent(Node::Plant, i, agent_daemon::Event::Plant(msg), true);
                     }
                 }
                 C::Reward(r) => {
                     let bytes = protocol::encode_round(&r);
                     let msg = wire::decode_reward(&bytes, r.agent, r.agent).expect("valid");
-                    self.send_agent(r.agent, agent_daemon::Event::Reward(msg), true);
+                    self.send_agent(Node::Plant, r.agent, agent_daemon::Event::Reward(msg), true);
                 }
                 C::Checkpoint(ck) => self.plant_ckpt = Some(*ck),
                 C::Finished => self.finished = true,
@@ -182,16 +207,22 @@ impl System {
                 C::Action(a) => {
                     let bytes = protocol::encode_round(&a);
                     let msg = wire::decode_action(&bytes, from, self.n(), ANY_ROUND).unwrap();
-                    self.send_plant(PlantEvent::Action(msg), true);
+                    self.send_plant(Node::Agent(from), PlantEvent::Action(msg), true);
                 }
                 C::Gossip { to, payload } => {
                     let (n, k) = (self.n(), self.model.k);
                     let msg = wire::decode_gossip(&payload, from, to, to, n, k, ANY_ROUND)
                         .expect("valid gossip");
-                    self.send_agent(to, agent_daemon::Event::Gossip(msg), true);
+                    self.send_agent(
+                        Node::Agent(from),
+                        to,
+                        agent_daemon::Event::Gossip(msg),
+                        true,
+                    );
                 }
                 C::DeclareReady => {
                     self.send_plant(
+                        Node::Agent(from),
                         PlantEvent::Ready {
                             agent: from,
                             up: true,
@@ -309,6 +340,7 @@ impl System {
         self.agents[i] = None;
         for to in 0..self.n() {
             self.send_agent(
+                Node::Plant,
                 to,
                 agent_daemon::Event::Alive {
                     agent: i,
@@ -318,6 +350,7 @@ impl System {
             );
         }
         self.send_plant(
+            Node::Plant,
             PlantEvent::Alive {
                 agent: i,
                 up: false,
@@ -335,12 +368,18 @@ impl System {
         };
         self.agents[i] = Some(AgentCore::new(agent, &self.spec, Some(restored), self.now));
         for agent in 0..self.n() {
-            self.send_agent(i, agent_daemon::Event::Alive { agent, up: true }, false);
+            self.send_agent(
+                Node::Plant,
+                i,
+                agent_daemon::Event::Alive { agent, up: true },
+                false,
+            );
         }
         for to in 0..self.n() {
-            self.send_agent(to, agent_daemon::Event::Alive { agent: i, up: true }, false);
+            let up = agent_daemon::Event::Alive { agent: i, up: true };
+            self.send_agent(Node::Plant, to, up, false);
         }
-        self.send_plant(PlantEvent::Alive { agent: i, up: true }, false);
+        self.send_plant(Node::Plant, PlantEvent::Alive { agent: i, up: true }, false);
         round
     }
 
@@ -404,7 +443,11 @@ fn plant_and_agent_cores_equal_the_simulator_bit_for_bit() {
 fn loss_of_every_kind_of_message_costs_deadlines_never_a_stall() {
     let rounds = 400;
     let cfg = config(6, WeightRule::Metropolis);
-    let mut sys = System::new(cfg, rounds, Faults { loss: 0.02 });
+    let faults = Faults {
+        loss: 0.02,
+        ..Faults::default()
+    };
+    let mut sys = System::with_timing(cfg, rounds, faults, fixed());
     sys.run_to_end(2_000_000);
     let timing = &sys.spec.timing;
     let v = sys.plant.view();
@@ -484,10 +527,10 @@ fn a_restarted_plant_prompts_at_its_checkpoint_and_every_agent_starts_there() {
     sys.queue.clear();
     sys.plant = PlantCore::new(&sys.spec, Some(100), Some(ck)).unwrap();
     for agent in 0..sys.n() {
-        sys.send_plant(PlantEvent::Alive { agent, up: true }, false);
-        sys.send_plant(PlantEvent::Ready { agent, up: true }, false);
+        sys.send_plant(Node::Plant, PlantEvent::Alive { agent, up: true }, false);
+        sys.send_plant(Node::Plant, PlantEvent::Ready { agent, up: true }, false);
     }
-    sys.send_plant(PlantEvent::Start, false);
+    sys.send_plant(Node::Plant, PlantEvent::Start, false);
     sys.run_until_round(ck_round + 1, 1_000_000);
     assert_eq!(sys.plant.view().restored_round, Some(ck_round));
     for i in 0..sys.n() {
@@ -507,4 +550,116 @@ fn a_restarted_plant_prompts_at_its_checkpoint_and_every_agent_starts_there() {
     sys.run_to_end(1_000_000);
     assert_eq!(sys.plant.view().rounds_run, 100);
     assert_eq!(sys.plant.view().missing_actions, 0);
+}
+
+/// The configured deadlines, waited out in full.
+fn fixed() -> Timing {
+    Timing {
+        deadlines: protocol::Deadlines::Fixed,
+        ..Timing::default()
+    }
+}
+
+/// Issue 13 on the cores: 20 % loss on every message to or from agent 0. With waits that
+/// follow the network the run keeps a pace close to the fault-free one, agent 0's edges
+/// show as missing, and the other agents mix each other every round; with fixed deadlines
+/// the same faults cost full deadlines. Simulated time, so the comparison is exact.
+#[test]
+fn one_lossy_agent_is_missing_edges_not_the_pace_of_the_run() {
+    let rounds = 400;
+    let run = |timing: Timing, faults: Faults| {
+        let mut sys =
+            System::with_timing(config(6, WeightRule::Metropolis), rounds, faults, timing);
+        sys.run_to_end(5_000_000);
+        sys
+    };
+    let lossy = Faults {
+        loss: 0.2,
+        lossy: Some(0),
+        late: 0.0,
+    };
+    let clean = run(Timing::default(), Faults::default());
+    let adaptive = run(Timing::default(), lossy);
+    let fixed = run(fixed(), lossy);
+    let secs = |s: &System| s.now.as_secs_f64();
+    eprintln!(
+        "simulated time for {rounds} rounds: fault-free {:.2} s, 20 % loss on agent 0 with adaptive waits {:.2} s, with fixed deadlines {:.2} s",
+        secs(&clean),
+        secs(&adaptive),
+        secs(&fixed)
+    );
+    assert!(adaptive.lost > 0 && fixed.lost > 0);
+    // Each lossy edge's first miss costs a clean floor once; after that a miss costs a
+    // few milliseconds, against a full deadline each time when fixed.
+    assert!(
+        secs(&adaptive) * 10.0 < secs(&fixed),
+        "adaptive waits cut the cost of loss"
+    );
+    assert!(
+        secs(&adaptive) < secs(&clean) + 5.0,
+        "{} vs {}",
+        secs(&adaptive),
+        secs(&clean)
+    );
+    for i in 1..6 {
+        let v = adaptive.agent(i).view();
+        let e0 = v.edges[&0];
+        assert!(e0.missing > 0, "agent {i} misses agent 0's gossip: {e0:?}");
+        assert!(e0.wait_ms < 50.0, "and waits little for it now: {e0:?}");
+        for j in (1..6).filter(|&j| j != i) {
+            let e = v.edges[&j];
+            assert_eq!(e.missing, 0, "agent {i} heard agent {j} every round: {e:?}");
+            assert!(e.delivered > 0);
+        }
+    }
+}
+
+/// Late messages (past every adaptive wait) are counted as late on their edge and in the
+/// plant's record, and never used: every critic stays finite and the run goes on.
+#[test]
+fn late_messages_are_counted_per_edge_and_never_used() {
+    let faults = Faults {
+        loss: 0.0,
+        lossy: None,
+        late: 0.05,
+    };
+    let mut sys = System::new(config(5, WeightRule::Uniform), 300, faults);
+    sys.run_to_end(5_000_000);
+    let late: u64 = (0..sys.n())
+        .map(|i| {
+            sys.agent(i)
+                .view()
+                .edges
+                .values()
+                .map(|e| e.late)
+                .sum::<u64>()
+        })
+        .sum();
+    let missing: u64 = (0..sys.n())
+        .map(|i| {
+            sys.agent(i)
+                .view()
+                .edges
+                .values()
+                .map(|e| e.missing)
+                .sum::<u64>()
+        })
+        .sum();
+    let plant_late: u64 = sys.plant.view().actions.values().map(|e| e.late).sum();
+    eprintln!("late gossip {late}, missing gossip {missing}, late actions {plant_late}");
+    assert!(
+        late > 0 && missing >= late,
+        "a late message was missing when its round closed"
+    );
+    assert!(plant_late > 0);
+    for i in 0..sys.n() {
+        let a = sys.agent(i);
+        let mixed: u64 = a.view().mixed_from.values().sum();
+        let delivered: u64 = a.view().edges.values().map(|e| e.delivered).sum();
+        assert_eq!(
+            mixed, delivered,
+            "agent {i} mixed exactly what came in time"
+        );
+        assert!(a.agent().w().iter().all(|x| x.is_finite()));
+    }
 }

@@ -180,6 +180,21 @@ fn the_dashboard_reports_what_the_agents_report_and_keeps_history_across_a_resta
                     .then_some(())
             },
         );
+        // The per-edge totals are the agent's own: each neighbour's gossip, delivered,
+        // late and missing, as agent i counted it.
+        let edges = get_json(dash, "/api/v1/edges").unwrap();
+        for (j, counts) in own["edges"].as_object().unwrap() {
+            let j: usize = j.parse().unwrap();
+            let e = edges["edges"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|e| e["from"] == j && e["to"] == i)
+                .unwrap_or_else(|| panic!("edge {j} -> {i} missing: {edges}"));
+            for field in ["delivered", "late", "missing"] {
+                assert_eq!(e["total"][field], counts[field], "{j} -> {i} {field}: {e}");
+            }
+        }
         // Every neighbour it mixed shows as heard on the right edge of the graph.
         for j in own["neighbours"].as_array().unwrap() {
             let j = j.as_u64().unwrap() as usize;
@@ -254,6 +269,7 @@ fn the_dashboard_reports_what_the_agents_report_and_keeps_history_across_a_resta
         "/api/v1/agents",
         "/api/v1/agents/{id}",
         "/api/v1/topology",
+        "/api/v1/edges",
         "/api/v1/history",
         "/api/v1/run/pause",
         "/api/v1/run/resume",

@@ -18,10 +18,19 @@ const RUN_TIMEOUT: Duration = Duration::from_secs(180);
 
 /// Runs `ROUNDS` rounds embedded and returns every agent's final state.
 async fn embedded_run(run: &str, sessions: Sessions, layout: Layout, dir: &Path) -> Vec<AgentView> {
-    let spec = SpecArgs::from_flags(["--run", run, "--n", &N.to_string(), "--topology", "full"])
-        .unwrap()
-        .spec()
-        .unwrap();
+    let spec = SpecArgs::from_flags([
+        "--run",
+        run,
+        "--n",
+        &N.to_string(),
+        "--topology",
+        "full",
+        "--deadlines",
+        "fixed",
+    ])
+    .unwrap()
+    .spec()
+    .unwrap();
     let run = EmbeddedRun {
         spec,
         sessions,
@@ -51,10 +60,19 @@ fn bits(xs: impl IntoIterator<Item = f64>) -> Vec<u64> {
 /// Steps the simulator and compares each agent when the simulator's copy has made as
 /// many learning steps as the networked one (its last round may be cut by the stop).
 fn assert_equals_simulator(run: &str, views: &[AgentView]) {
-    let spec = SpecArgs::from_flags(["--run", run, "--n", &N.to_string(), "--topology", "full"])
-        .unwrap()
-        .spec()
-        .unwrap();
+    let spec = SpecArgs::from_flags([
+        "--run",
+        run,
+        "--n",
+        &N.to_string(),
+        "--topology",
+        "full",
+        "--deadlines",
+        "fixed",
+    ])
+    .unwrap()
+    .spec()
+    .unwrap();
     let mut sim = marl_core::NetworkedSim::new(marl_core::Model::new(spec.config).unwrap());
     let mut checked = [false; N];
     for _ in 0..ROUNDS {

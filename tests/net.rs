@@ -1,8 +1,9 @@
 //! Multi-process tests of the networked runtime: real `netmarl plant` / `netmarl agent`
 //! processes talking zenoh over loopback (one integration-test binary for the network).
 //!
-//! Every wait is bounded; no assertion is on speed. The link-cut test needs root and
-//! iptables (CI runs as root); set NETMARL_SKIP_IPTABLES=1 to skip only that test.
+//! Every wait is bounded; no assertion is on speed. The link-cut and lossy-lane tests
+//! need root and iptables (CI runs as root); set NETMARL_SKIP_IPTABLES=1 to skip them
+//! (the lossy-lane test also skips itself where iptables cannot run).
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -34,14 +35,24 @@ struct ClusterSpec {
     gossip_deadline_ms: u64,
     action_deadline_ms: u64,
     checkpoint_every: u64,
-    /// Each agent on its own loopback address 127.0.0.(10+i) (for OS-level cuts).
+    /// Each agent on its own loopback address 127.0.0.(first_address + i) (for OS-level
+    /// cuts).
     distinct_addresses: bool,
+    /// The first of those addresses' last byte: tests that run at the same time and
+    /// touch iptables use ranges of their own.
+    first_address: u8,
     /// Link lease (failure detection). Tests that inject no fault use a long one, so a
     /// CPU-starved process (CI beside a build) is never taken for a dead one.
     lease_ms: u64,
     /// A key directory (`netmarl keys`, run `t`): QUIC endpoints and every process on its
     /// role's config (mutual TLS, user/password, default-deny ACL).
     keys: Option<PathBuf>,
+    /// `--lossy-lane` of every process (on by default, as the binary's).
+    lossy_lane: bool,
+    /// `--deadlines` of the run. Fixed unless a test is about adaptive waits: the bit-for-bit
+    /// comparisons need every message of a round kept, and on a loaded 2-core CI host a
+    /// message can come later than an adaptive wait's 50 ms floor with no fault at all.
+    deadlines: &'static str,
 }
 
 impl Default for ClusterSpec {
@@ -56,8 +67,11 @@ impl Default for ClusterSpec {
             action_deadline_ms: 20_000,
             checkpoint_every: 100,
             distinct_addresses: false,
+            first_address: 10,
             lease_ms: 1000,
             keys: None,
+            lossy_lane: true,
+            deadlines: "fixed",
         }
     }
 }
@@ -79,7 +93,7 @@ impl ClusterSpec {
         let n = self.n;
         let ip = |i: usize| {
             if self.distinct_addresses {
-                [127, 0, 0, 10 + i as u8]
+                [127, 0, 0, self.first_address + i as u8]
             } else {
                 [127, 0, 0, 1]
             }
@@ -131,6 +145,8 @@ impl ClusterSpec {
             self.gossip_deadline_ms.to_string(),
             s("--action-deadline-ms"),
             self.action_deadline_ms.to_string(),
+            s("--deadlines"),
+            s(self.deadlines),
         ]);
         plant_args.extend([
             s("--checkpoint-every"),
@@ -150,6 +166,11 @@ impl ClusterSpec {
             plant_args.extend([s("--rounds"), r.to_string()]);
         }
         plant_args.extend(config(protocol::secure::Role::Plant));
+        let lane = [
+            s("--lossy-lane"),
+            s(if self.lossy_lane { "on" } else { "off" }),
+        ];
+        plant_args.extend(lane.clone());
         let mut agents = Vec::new();
         for i in 0..n {
             // Dial with our own address as source, so OS rules can tell agents apart.
@@ -192,6 +213,7 @@ impl ClusterSpec {
                 ]);
             }
             a.extend(config(protocol::secure::Role::Agent(i)));
+            a.extend(lane.clone());
             agents.push(Proc::start(a, dir.join(format!("agent{i}.log"))));
         }
         let plant = Proc::start(plant_args, dir.join("plant.log"));
@@ -743,6 +765,288 @@ fn an_os_level_link_cut_is_detected_the_rest_keeps_exchanging_and_the_heal_resto
         detection.as_secs_f64(),
         back.as_secs_f64(),
         round_before_heal - round_at_cut
+    );
+}
+
+/// Whether iptables can be driven here (root, the binary present); the reason if not.
+fn iptables_unavailable() -> Option<&'static str> {
+    if std::env::var_os("NETMARL_SKIP_IPTABLES").is_some() {
+        return Some("NETMARL_SKIP_IPTABLES is set");
+    }
+    (!iptables(&["-L", "INPUT", "-n"]))
+        .then_some("iptables cannot be run (needs root and iptables)")
+}
+
+/// `iptables -w args`, its standard output when it succeeds.
+fn iptables_out(args: &[&str]) -> Option<String> {
+    let out = Command::new("iptables")
+        .arg("-w")
+        .args(args)
+        .output()
+        .ok()?;
+    out.status
+        .success()
+        .then(|| String::from_utf8_lossy(&out.stdout).into_owned())
+}
+
+/// Chains of our own, each jumped to from a built-in chain (`INPUT`, `OUTPUT`); on drop
+/// (a panicking test included) the jumps go and the chains are flushed and deleted.
+struct Chains {
+    made: Vec<(String, &'static str)>,
+}
+
+impl Chains {
+    fn new() -> Self {
+        Self { made: Vec::new() }
+    }
+
+    /// Creates chain `NETMARL_<tag><pid>` with `rules` (each appended) and jumps to it
+    /// first thing in `hook`.
+    fn add(&mut self, tag: &str, hook: &'static str, rules: &[Vec<String>]) -> String {
+        let chain = format!("NETMARL_{tag}{}", std::process::id() % 100_000);
+        assert!(iptables(&["-N", &chain]), "cannot create chain {chain}");
+        self.made.push((chain.clone(), hook));
+        for rule in rules {
+            let mut args = vec!["-A", chain.as_str()];
+            args.extend(rule.iter().map(String::as_str));
+            assert!(iptables(&args), "iptables {args:?}");
+        }
+        assert!(iptables(&["-I", hook, "-j", &chain]));
+        chain
+    }
+}
+
+impl Drop for Chains {
+    fn drop(&mut self) {
+        for (chain, hook) in self.made.drain(..).rev() {
+            iptables(&["-D", hook, "-j", &chain]);
+            iptables(&["-F", &chain]);
+            iptables(&["-X", &chain]);
+        }
+    }
+}
+
+fn rule(words: &[&str]) -> Vec<String> {
+    words.iter().map(|w| w.to_string()).collect()
+}
+
+/// Drops `probability` of every packet to `addr` (on INPUT) and of every packet from it
+/// (on OUTPUT): on loopback each packet passes both hooks, so each direction loses
+/// `probability` once.
+fn lossy(addr: &str, probability: f64) -> Chains {
+    let p = probability.to_string();
+    let drop_if = |dir: &str| {
+        rule(&[
+            dir,
+            addr,
+            "-m",
+            "statistic",
+            "--mode",
+            "random",
+            "--probability",
+            &p,
+            "-j",
+            "DROP",
+        ])
+    };
+    let mut c = Chains::new();
+    c.add("LI", "INPUT", &[drop_if("-d")]);
+    c.add("LO", "OUTPUT", &[drop_if("-s")]);
+    c
+}
+
+/// Counts the packets `addr` sends, UDP and TCP apart (rules that only count); read with
+/// [`sent_packets`].
+fn count_sent(addr: &str) -> (Chains, String) {
+    let mut c = Chains::new();
+    let chain = c.add(
+        "S",
+        "OUTPUT",
+        &[
+            rule(&["-s", addr, "-p", "udp", "-j", "RETURN"]),
+            rule(&["-s", addr, "-p", "tcp", "-j", "RETURN"]),
+        ],
+    );
+    (c, chain)
+}
+
+/// `(udp, tcp)` packets counted so far in `chain` (see [`count_sent`]).
+fn sent_packets(chain: &str) -> (u64, u64) {
+    let text = iptables_out(&["-L", chain, "-v", "-x", "-n"]).expect("list the counting chain");
+    let (mut udp, mut tcp) = (0, 0);
+    for line in text.lines().skip(2) {
+        let f: Vec<&str> = line.split_whitespace().collect();
+        let (Some(pkts), Some(prot)) = (f.first().and_then(|p| p.parse::<u64>().ok()), f.get(3))
+        else {
+            continue;
+        };
+        match *prot {
+            "udp" | "17" => udp += pkts,
+            "tcp" | "6" => tcp += pkts,
+            _ => {}
+        }
+    }
+    (udp, tcp)
+}
+
+/// What one lane did over a fault-free window and a window of 20 % loss on agent 0.
+#[derive(Debug)]
+struct LaneRun {
+    /// Rounds of the fault-free window and the packets agent 0 sent in it.
+    clean_rounds: u64,
+    udp: u64,
+    tcp: u64,
+    /// Rounds the run advanced in the lossy window.
+    lossy_rounds: u64,
+    lossy_seconds: f64,
+    /// Per neighbour j of agent 0: rounds j completed in the lossy window, and how many of
+    /// them mixed agent 0's gossip.
+    from_lossy: Vec<(u64, u64)>,
+    /// The least share of rounds any pair without agent 0 mixed in the lossy window.
+    others_min_share: f64,
+    /// Per neighbour j: its edge record of agent 0 at the end (delivered/late/missing),
+    /// when its build keeps one.
+    edges: Vec<Value>,
+}
+
+/// A run of 4 agents (full graph, each on its own address, 127.0.0.40 and up: the cut
+/// test, which may run at the same time, uses .10 and up) with `lossy_lane`: packets
+/// agent 0 sends over 3 s fault-free, then 10 s of 20 % loss on agent 0's address.
+fn lane_run(lossy_lane: bool) -> LaneRun {
+    const AGENT0: &str = "127.0.0.40";
+    let n = 4;
+    let spec = ClusterSpec {
+        n,
+        topology: TopologySpec::Full,
+        gossip_deadline_ms: 50,
+        action_deadline_ms: 150,
+        distinct_addresses: true,
+        first_address: 40,
+        // Under loss a TCP link's keep-alives are retransmitted too: a longer lease keeps
+        // the sessions up, so the window measures messages, not reconnections.
+        lease_ms: 3000,
+        lossy_lane,
+        // The waits that follow the network: a lost message costs agent 0's neighbours
+        // a few milliseconds once its record shows it lossy.
+        deadlines: "adaptive",
+        ..ClusterSpec::default()
+    };
+    let c = spec.start();
+    c.wait_round(100, Duration::from_secs(120));
+    let (counting, chain) = count_sent(AGENT0);
+    let r0 = c.plant_round();
+    std::thread::sleep(Duration::from_secs(3));
+    let (udp, tcp) = sent_packets(&chain);
+    let clean_rounds = c.plant_round() - r0;
+    drop(counting);
+    let rounds_of = |st: &[Value]| -> Vec<u64> {
+        st.iter()
+            .map(|s| s["counters"]["rounds"].as_u64().unwrap())
+            .collect()
+    };
+    let mixed_of = |st: &[Value], i: usize, j: usize| -> u64 {
+        st[i]["mixed_from"][j.to_string()].as_u64().unwrap_or(0)
+    };
+    let states = || -> Vec<Value> { (0..n).map(|i| c.agent_state(i).unwrap()).collect() };
+    let before = states();
+    let round_at = c.plant_round();
+    let t0 = Instant::now();
+    let loss = lossy(AGENT0, 0.2);
+    std::thread::sleep(Duration::from_secs(10));
+    let after = states();
+    let lossy_rounds = c.plant_round() - round_at;
+    let lossy_seconds = t0.elapsed().as_secs_f64();
+    drop(loss);
+    let (rb, ra) = (rounds_of(&before), rounds_of(&after));
+    let from_lossy = (1..n)
+        .map(|j| {
+            (
+                ra[j] - rb[j],
+                mixed_of(&after, j, 0) - mixed_of(&before, j, 0),
+            )
+        })
+        .collect();
+    let mut others_min_share = f64::INFINITY;
+    for j in 1..n {
+        for k in (1..n).filter(|&k| k != j) {
+            let mixed = mixed_of(&after, j, k) - mixed_of(&before, j, k);
+            // The states are read one agent at a time, a round or two apart.
+            let share = (mixed + 2) as f64 / (ra[j] - rb[j]).max(1) as f64;
+            others_min_share = others_min_share.min(share);
+        }
+    }
+    let edges = (1..n).map(|j| after[j]["edges"]["0"].clone()).collect();
+    LaneRun {
+        clean_rounds,
+        udp,
+        tcp,
+        lossy_rounds,
+        lossy_seconds,
+        from_lossy,
+        others_min_share,
+        edges,
+    }
+}
+
+/// Issue 13's lossy lane, across processes and the kernel: per-round messages ride UDP
+/// beside each TCP session, so 20 % packet loss on one agent's address (iptables, both
+/// directions) shows up as that agent's missing gossip while the run goes on and every
+/// other pair keeps exchanging. The control run without the lane sends no UDP at all.
+/// Speeds are printed side by side, not asserted.
+#[test]
+fn per_round_messages_ride_udp_so_loss_on_one_agent_is_its_missing_gossip_not_a_stall() {
+    if let Some(why) = iptables_unavailable() {
+        eprintln!("skipped: {why}; this test drops packets with iptables");
+        return;
+    }
+    let on = lane_run(true);
+    let off = lane_run(false);
+    for (lane, r) in [("on", &on), ("off", &off)] {
+        let share: Vec<String> = r
+            .from_lossy
+            .iter()
+            .map(|(rounds, mixed)| format!("{mixed}/{rounds}"))
+            .collect();
+        eprintln!(
+            "lossy lane {lane}: fault-free, agent 0 sent {} UDP and {} TCP packets in {} rounds ({:.1} UDP, {:.1} TCP per round); with 20 % loss on agent 0: {} rounds in {:.1} s ({:.1} rounds/s), its neighbours mixed its gossip in {} of their rounds, the other pairs in at least {:.0} % of theirs; agent 0's edge at its neighbours: {:?}",
+            r.udp,
+            r.tcp,
+            r.clean_rounds,
+            r.udp as f64 / r.clean_rounds.max(1) as f64,
+            r.tcp as f64 / r.clean_rounds.max(1) as f64,
+            r.lossy_rounds,
+            r.lossy_seconds,
+            r.lossy_rounds as f64 / r.lossy_seconds,
+            share.join(", "),
+            100.0 * r.others_min_share.min(1.0),
+            r.edges
+        );
+    }
+    // Where the messages go. Each round agent 0 sends its action and a gossip message to
+    // each of 3 neighbours, each express (a datagram of its own).
+    assert!(on.clean_rounds >= 20, "{on:?}");
+    assert!(
+        on.udp >= 3 * on.clean_rounds,
+        "with the lane, agent 0's per-round messages ride UDP: {on:?}"
+    );
+    assert_eq!(off.udp, 0, "without the lane nothing rides UDP: {off:?}");
+    // Loss on one agent: the run keeps going, its gossip goes missing at its neighbours
+    // (not every round: it is not cut off), and the other pairs lose nothing of note.
+    assert!(
+        on.lossy_rounds >= 20,
+        "the run kept advancing under loss on agent 0: {on:?}"
+    );
+    for &(rounds, mixed) in &on.from_lossy {
+        assert!(rounds >= 10, "{on:?}");
+        assert!(
+            mixed < rounds,
+            "agent 0's lost gossip shows as rounds mixed without it: {on:?}"
+        );
+        assert!(mixed > 0, "agent 0 was not cut off: {on:?}");
+    }
+    assert!(
+        on.others_min_share >= 0.9,
+        "pairs without agent 0 kept exchanging: {on:?}"
     );
 }
 

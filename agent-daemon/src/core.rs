@@ -22,9 +22,10 @@ use marl_core::critic::CriticPoint;
 use marl_core::nalgebra::DVector;
 use marl_core::{Agent, AgentError, AgentSnapshot, Observation, Received};
 use protocol::{
-    ActionMsg, AgentView, GossipMsg, PROTOCOL_VERSION, PlantMsg, Reject, RewardMsg, RunSpec,
-    TelemetryMsg,
+    ActionMsg, AgentView, Deadlines, GossipMsg, PROTOCOL_VERSION, PlantMsg, Reject, RewardMsg,
+    RunSpec, TelemetryMsg,
 };
+use runtime::deadline::{FLOOR_CLEAN, PeerRecord};
 use runtime::{Core, Input};
 use tracing::Level;
 
@@ -98,16 +99,24 @@ pub struct Restored {
 }
 
 /// The gossip phase of one round, as explicit state: which round, whom the agent waits
-/// for, until when. (Per-neighbour deadlines and late/missing counts go here.)
+/// for, until when.
 #[derive(Clone, Debug, PartialEq)]
 struct GossipWait {
     /// The round whose critics are awaited.
     round: u64,
-    /// The intended neighbours of the round (ascending).
-    intended: Vec<usize>,
-    /// When the wait ends without the missing ones.
-    deadline: Duration,
-    /// When the round's observation was handled (the round's timing starts here).
+    /// The intended neighbours of the round (ascending), each with the time the wait for
+    /// it ends (armed from its record when the wait began).
+    intended: Vec<(usize, Duration)>,
+    /// When the round's observation was handled (the round's timing and every neighbour's
+    /// arrival delay start here).
+    started: Duration,
+}
+
+/// The last round whose gossip phase closed: a neighbour's message for it that comes now
+/// is late, and its delay is measured from `started`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Closed {
+    round: u64,
     started: Duration,
 }
 
@@ -122,8 +131,15 @@ pub struct AgentCore {
     n: usize,
     /// The fixed point whose `Q` the view reports.
     probe: CriticPoint,
-    /// How long a round waits for gossip.
+    /// The longest a round waits for gossip (the configured deadline; in clock mode at
+    /// most half the plant's period, so the action makes the next tick).
     gossip_deadline: Duration,
+    /// Whether waits adapt to each neighbour's record.
+    deadlines: Deadlines,
+    /// Each agent's record as this agent's neighbour (indexed by id).
+    records: Vec<PeerRecord>,
+    /// The last closed gossip phase (late messages are judged against it).
+    closed: Option<Closed>,
     /// How long readiness waits for the other agents.
     start_timeout: Duration,
     /// Checkpoint every this many rounds (≥ 1).
@@ -134,12 +150,14 @@ pub struct AgentCore {
     ready: bool,
     /// Agents whose liveliness token is seen (this one included).
     alive: BTreeSet<usize>,
-    /// Observations awaiting their reward, by round (at most [`PENDING_ROUNDS`]).
-    steps: BTreeMap<u64, Observation>,
+    /// Observations awaiting their reward, by round (at most [`PENDING_ROUNDS`]), with
+    /// whether this agent's own action was missing from the round.
+    steps: BTreeMap<u64, (Observation, bool)>,
     /// Rewards awaiting their observation, by round (at most [`PENDING_ROUNDS`]).
     rewards: BTreeMap<u64, f64>,
-    /// The newest accepted gossip per neighbour (at most one per agent of the run).
-    inbox: BTreeMap<usize, GossipMsg>,
+    /// The newest accepted gossip per neighbour (at most one per agent of the run), with
+    /// when it arrived.
+    inbox: BTreeMap<usize, (GossipMsg, Duration)>,
     /// The gossip phase in progress, if any.
     wait: Option<GossipWait>,
     /// Plant and reward events that arrived during the gossip phase (at most
@@ -175,12 +193,19 @@ impl AgentCore {
             checkpoint_round: restored.map(|r| r.round),
             ..AgentView::default()
         };
+        let mut gossip_deadline = Duration::from_millis(spec.timing.gossip_deadline_ms);
+        if spec.timing.period_ms > 0 {
+            gossip_deadline = gossip_deadline.min(Duration::from_millis(spec.timing.period_ms) / 2);
+        }
         let mut core = Self {
             agent,
             me,
             n,
             probe,
-            gossip_deadline: Duration::from_millis(spec.timing.gossip_deadline_ms),
+            gossip_deadline,
+            deadlines: spec.timing.deadlines,
+            records: vec![PeerRecord::default(); n],
+            closed: None,
             start_timeout: Duration::from_millis(spec.timing.start_timeout_ms),
             checkpoint_every: spec.checkpoint_every.max(1),
             created: now,
@@ -256,6 +281,24 @@ impl AgentCore {
 
     /// A plant or reward event, outside a gossip phase.
     fn apply(&mut self, ev: Event, out: &mut Vec<Command>) -> Outcome {
+        // A step or reward of a round before the one this agent acted in last is for a
+        // round gone by (it came late, or twice): dropped and counted.
+        let round = match &ev {
+            Event::Plant(PlantMsg::Step { round, .. }) | Event::Reward(RewardMsg { round, .. }) => {
+                Some(*round)
+            }
+            _ => None,
+        };
+        if round.is_some_and(|r| r < self.round_now) {
+            *self
+                .view
+                .counters
+                .rejected
+                .entry(Reject::Stale.as_str().to_owned())
+                .or_default() += 1;
+            self.dirty = true;
+            return Ok(());
+        }
         match ev {
             Event::Plant(PlantMsg::Prompt { round, s, .. }) => {
                 // Bootstrapping or a restarted plant: a new chain starts at s.
@@ -278,6 +321,7 @@ impl AgentCore {
                 actions,
                 means,
                 s_next,
+                missing,
                 ..
             }) => {
                 let obs = Observation {
@@ -287,7 +331,7 @@ impl AgentCore {
                     means,
                     s_next,
                 };
-                self.steps.insert(round, obs);
+                self.steps.insert(round, (obs, missing.contains(&self.me)));
                 Ok(())
             }
             Event::Reward(r) => {
@@ -304,10 +348,10 @@ impl AgentCore {
     fn progress(&mut self, now: Duration, out: &mut Vec<Command>) -> Outcome {
         loop {
             if let Some(wait) = &self.wait {
-                if !self.gossip_complete(wait) {
+                if self.wait_end(wait).is_some_and(|end| now < end) {
                     return Ok(());
                 }
-                self.end_wait(now, false, out)?;
+                self.end_wait(now, out)?;
                 continue;
             }
             if let Some(round) = self
@@ -316,11 +360,15 @@ impl AgentCore {
                 .copied()
                 .find(|r| self.rewards.contains_key(r))
             {
-                let obs = self.steps.remove(&round).expect("present");
+                let (obs, own_missing) = self.steps.remove(&round).expect("present");
                 let reward = self.rewards.remove(&round).expect("present");
                 self.steps.retain(|r, _| *r > round);
                 self.rewards.retain(|r, _| *r > round);
-                self.on_round(now, obs, reward, out)?;
+                if own_missing {
+                    self.skip_round(now, &obs, out)?;
+                } else {
+                    self.on_round(now, obs, reward, out)?;
+                }
                 continue;
             }
             while self.steps.len() > PENDING_ROUNDS {
@@ -334,6 +382,23 @@ impl AgentCore {
             };
             self.apply(ev, out)?;
         }
+    }
+
+    /// This agent's action is missing from round `obs.round` (lost, or late at the plant):
+    /// the round's transition is not one its policy drew, so it is not learned from; a new
+    /// chain starts at the step's next state and the agent acts for the next round.
+    fn skip_round(&mut self, now: Duration, obs: &Observation, out: &mut Vec<Command>) -> Outcome {
+        self.agent.start(obs.s_next);
+        self.view.counters.skipped_rounds += 1;
+        self.view.counters.resyncs += 1;
+        out.push(Command::Log(
+            Level::DEBUG,
+            format!(
+                "round {}: own action missing at the plant, not learned from",
+                obs.round
+            ),
+        ));
+        self.finish_round(now, obs.round, now, out)
     }
 
     /// Round `obs.round` has its step and reward: learn, then gossip (or finish at once
@@ -376,8 +441,16 @@ impl AgentCore {
             degree: g.degree,
             w: g.wt.iter().copied().collect(),
         });
-        let intended = self.agent.pending_neighbours().to_vec();
-        for &to in &intended {
+        let intended: Vec<(usize, Duration)> = self
+            .agent
+            .pending_neighbours()
+            .iter()
+            .map(|&j| {
+                let wait = self.records[j].wait(self.deadlines, self.gossip_deadline, FLOOR_CLEAN);
+                (j, now + wait)
+            })
+            .collect();
+        for &(to, _) in &intended {
             out.push(Command::Gossip {
                 to,
                 payload: payload.clone(),
@@ -388,27 +461,41 @@ impl AgentCore {
         self.wait = Some(GossipWait {
             round,
             intended,
-            deadline: now + self.gossip_deadline,
             started: now,
         });
         Ok(())
     }
 
-    /// Every expected neighbour (intended ∩ alive) delivered the round (or a later one).
-    fn gossip_complete(&self, wait: &GossipWait) -> bool {
-        wait.intended.iter().all(|j| {
-            !self.alive.contains(j) || self.inbox.get(j).is_some_and(|m| m.round >= wait.round)
-        })
+    /// When the gossip phase ends: the latest deadline among the expected neighbours
+    /// (intended ∩ alive) that have not delivered the round (or a later one); `None` once
+    /// every one of them has.
+    fn wait_end(&self, wait: &GossipWait) -> Option<Duration> {
+        wait.intended
+            .iter()
+            .filter(|(j, _)| {
+                self.alive.contains(j)
+                    && !self
+                        .inbox
+                        .get(j)
+                        .is_some_and(|(m, _)| m.round >= wait.round)
+            })
+            .map(|&(_, until)| until)
+            .max()
     }
 
     /// Ends the gossip phase: mix with what arrived for the round, then finish it.
-    fn end_wait(&mut self, now: Duration, timed_out: bool, out: &mut Vec<Command>) -> Outcome {
+    fn end_wait(&mut self, now: Duration, out: &mut Vec<Command>) -> Outcome {
         let wait = self.wait.take().expect("a gossip phase is in progress");
+        self.closed = Some(Closed {
+            round: wait.round,
+            started: wait.started,
+        });
         let heard: Vec<&GossipMsg> = wait
             .intended
             .iter()
-            .filter_map(|j| self.inbox.get(j))
-            .filter(|m| m.round == wait.round)
+            .filter_map(|(j, _)| self.inbox.get(j))
+            .filter(|(m, _)| m.round == wait.round)
+            .map(|(m, _)| m)
             .collect();
         let vectors: Vec<DVector<f64>> = heard
             .iter()
@@ -428,6 +515,7 @@ impl AgentCore {
             .agent
             .mix(&received)
             .expect("a pending update exists after learning");
+        let timed_out = self.record_edges(&wait);
         let v = &mut self.view;
         v.degree = wait.intended.len();
         v.neighbours = report
@@ -446,6 +534,38 @@ impl AgentCore {
         v.counters.gossip_timeouts += u64::from(timed_out);
         v.counters.gossip_ms_sum += millis(now.saturating_sub(wait.started));
         self.finish_round(now, wait.round, wait.started, out)
+    }
+
+    /// Counts how each intended neighbour's gossip fared in the closed round `wait` and
+    /// feeds its record; whether any expected one was missing.
+    fn record_edges(&mut self, wait: &GossipWait) -> bool {
+        let mut timed_out = false;
+        for &(j, _) in &wait.intended {
+            let arrived = self
+                .inbox
+                .get(&j)
+                .filter(|(m, _)| m.round == wait.round)
+                .map(|(_, at)| at.saturating_sub(wait.started));
+            let edge = self.view.edges.entry(j).or_default();
+            match arrived {
+                Some(delay) => {
+                    edge.delivered += 1;
+                    self.records[j].arrived(delay);
+                }
+                None => {
+                    edge.missing += 1;
+                    // A neighbour known gone is not a lossy link; its record is kept.
+                    if self.alive.contains(&j) {
+                        timed_out = true;
+                        self.records[j].missed();
+                    }
+                }
+            }
+            let rec = &self.records[j];
+            edge.wait_ms = millis(rec.wait(self.deadlines, self.gossip_deadline, FLOOR_CLEAN));
+            edge.delay_p99_ms = millis(rec.p99());
+        }
+        timed_out
     }
 
     /// After round `round`'s learning (and mixing): act for the next round, report,
@@ -521,7 +641,8 @@ impl AgentCore {
         let verdict = if msg.from >= self.n || msg.from == self.me {
             Some(Reject::Sender)
         } else if msg.round < self.round_now {
-            Some(Reject::Stale)
+            self.late(now, &msg);
+            return Ok(());
         } else if msg.round > self.round_now + GOSSIP_AHEAD {
             Some(Reject::Future)
         } else {
@@ -536,12 +657,22 @@ impl AgentCore {
         if self
             .inbox
             .get(&msg.from)
-            .is_none_or(|old| old.round <= msg.round)
+            .is_none_or(|(old, _)| old.round <= msg.round)
         {
-            self.inbox.insert(msg.from, msg);
+            self.inbox.insert(msg.from, (msg, now));
         }
         self.view.counters.gossip_received += 1;
         self.progress(now, out)
+    }
+
+    /// A neighbour's gossip for a round this agent already closed: counted as late on its
+    /// edge (and in its record when it is for the round just closed), never mixed.
+    fn late(&mut self, now: Duration, msg: &GossipMsg) {
+        self.dirty = true;
+        self.view.edges.entry(msg.from).or_default().late += 1;
+        if let Some(c) = self.closed.filter(|c| c.round == msg.round) {
+            self.records[msg.from].late(now.saturating_sub(c.started));
+        }
     }
 
     /// Counts a gossip message outside the round window. Right after a restart (this
@@ -647,11 +778,11 @@ impl Core for AgentCore {
             return;
         }
         let emitted = out.len();
-        // A deadline that has passed counts first, whatever the input: under a steady
-        // stream of events the timer may come late, and the outcome must not depend on it.
+        // A deadline that has passed counts first, whatever the input (the runtime hands
+        // an event its arrival time, so one that came in time is never behind it).
         let mut result = match &self.wait {
-            Some(w) if now >= w.deadline => self
-                .end_wait(now, true, out)
+            Some(w) if self.wait_end(w).is_none_or(|end| now >= end) => self
+                .end_wait(now, out)
                 .and_then(|()| self.progress(now, out)),
             _ => Ok(()),
         };
@@ -674,7 +805,7 @@ impl Core for AgentCore {
         if self.failed {
             return None;
         }
-        let gossip = self.wait.as_ref().map(|w| w.deadline);
+        let gossip = self.wait.as_ref().and_then(|w| self.wait_end(w));
         match (gossip, self.ready_due()) {
             (Some(a), Some(b)) => Some(a.min(b)),
             (a, b) => a.or(b),
@@ -691,7 +822,13 @@ mod tests {
     const DEADLINE: Duration = Duration::from_millis(400);
     const START: Duration = Duration::from_millis(30_000);
 
+    /// The protocol's branches are tested with fixed deadlines (a wait is the configured
+    /// deadline); the adaptive ones have tests of their own below.
     fn spec(n: usize, every: u64) -> RunSpec {
+        spec_with(n, every, Deadlines::Fixed, 0)
+    }
+
+    fn spec_with(n: usize, every: u64, deadlines: Deadlines, period_ms: u64) -> RunSpec {
         RunSpec {
             v: PROTOCOL_VERSION,
             run: "t".into(),
@@ -703,6 +840,8 @@ mod tests {
             timing: Timing {
                 gossip_deadline_ms: DEADLINE.as_millis() as u64,
                 start_timeout_ms: START.as_millis() as u64,
+                period_ms,
+                deadlines,
                 ..Timing::default()
             },
             checkpoint_every: every,
@@ -729,7 +868,11 @@ mod tests {
         }
 
         fn restored(n: usize, every: u64, from: Option<(AgentSnapshot, u64)>) -> Self {
-            let spec = spec(n, every);
+            Self::with_spec(&spec(n, every), from)
+        }
+
+        fn with_spec(spec: &RunSpec, from: Option<(AgentSnapshot, u64)>) -> Self {
+            let n = spec.config.n;
             let model = Model::new(spec.config.clone()).unwrap();
             let k = model.k;
             let (agent, restored) = match from {
@@ -742,7 +885,7 @@ mod tests {
                     }),
                 ),
             };
-            let core = AgentCore::new(agent, &spec, restored, Duration::ZERO);
+            let core = AgentCore::new(agent, spec, restored, Duration::ZERO);
             Self {
                 core,
                 now: Duration::ZERO,
@@ -813,7 +956,11 @@ mod tests {
 
         /// Everyone alive, Prompt at 0, rounds `0..rounds` complete.
         fn running(n: usize, every: u64, rounds: u64) -> Self {
-            let mut rig = Self::new(n, every);
+            Self::running_with(&spec(n, every), rounds)
+        }
+
+        fn running_with(spec: &RunSpec, rounds: u64) -> Self {
+            let mut rig = Self::with_spec(spec, None);
             rig.all_alive();
             rig.prompt(0);
             for r in 0..rounds {
@@ -973,10 +1120,14 @@ mod tests {
         assert_eq!(v.missing, [2]);
         assert_eq!(v.counters.gossip_timeouts, 1);
         assert_eq!(v.degree, 2);
-        // Its late message is for a round gone by: stale, never mixed.
+        // Its late message is for a round gone by: late on its edge, never mixed.
         let out = rig.gossip(2, 1);
-        assert_eq!(view(&out).counters.rejected.get("stale"), Some(&1));
-        assert_eq!(view(&out).mixed_from.get(&2), None);
+        let v = view(&out);
+        assert_eq!(v.edges[&2].late, 1);
+        assert_eq!(v.edges[&2].missing, 1);
+        assert_eq!(v.edges[&1].delivered, 1);
+        assert_eq!(v.counters.rejected.get("stale"), None);
+        assert_eq!(v.mixed_from.get(&2), None);
         assert_eq!(warnings(&out), 0);
     }
 
@@ -1019,7 +1170,7 @@ mod tests {
     }
 
     #[test]
-    fn stale_and_future_gossip_is_counted_at_debug_and_never_mixed() {
+    fn late_and_future_gossip_is_counted_and_never_mixed() {
         let mut rig = Rig::running(3, 100, 3);
         // Acted for round 3: [3, 5] is the window.
         rig.step(3);
@@ -1028,14 +1179,14 @@ mod tests {
         out.extend(rig.gossip(1, 6));
         out.extend(rig.gossip(2, 0));
         let v = view(&out);
-        assert_eq!(v.counters.rejected.get("stale"), Some(&2));
+        assert_eq!((v.edges[&1].late, v.edges[&2].late), (1, 1));
         assert_eq!(v.counters.rejected.get("future"), Some(&1));
         assert_eq!(v.counters.gossip_received, 2 * 2, "only rounds 1 and 2's");
         assert!(rig.core.is_waiting(), "none of them delivers round 3");
         assert_eq!(warnings(&out), 0);
         assert!(
             out.iter()
-                .any(|c| matches!(c, Command::Log(Level::DEBUG, l) if l.contains("stale")))
+                .any(|c| matches!(c, Command::Log(Level::DEBUG, l) if l.contains("future")))
         );
         let out = rig.fire();
         assert_eq!(view(&out).missing, [1, 2]);
@@ -1299,5 +1450,131 @@ mod tests {
         out.extend(rig.gossip(7, 1));
         assert_eq!(view(&out).counters.rejected.get("sender"), Some(&2));
         assert!(rig.core.inbox.is_empty());
+    }
+
+    /// Agent 0 in adaptive mode, rounds 0..=`rounds` done with every neighbour delivering
+    /// `delay_ms` after the wait began.
+    fn adaptive(n: usize, rounds: u64, delay_ms: u64) -> Rig {
+        let mut rig = Rig::running_with(&spec_with(n, 100, Deadlines::Adaptive, 0), 1);
+        for r in 1..=rounds {
+            rig.step(r);
+            rig.reward(r);
+            rig.later(delay_ms);
+            for j in 1..n {
+                rig.gossip(j, r);
+            }
+        }
+        rig
+    }
+
+    #[test]
+    fn adaptive_waits_cut_a_clean_neighbour_at_the_clean_floor_then_follow_its_delays() {
+        use runtime::deadline::{FLOOR_CLEAN, MARGIN};
+        let mut rig = adaptive(3, 5, 1);
+        // Agent 2's round-6 message is lost: with a clean record it gets the clean floor.
+        let started = rig.now;
+        rig.step(6);
+        rig.reward(6);
+        rig.later(1);
+        rig.gossip(1, 6);
+        assert_eq!(rig.core.wake_at(), Some(started + FLOOR_CLEAN));
+        let out = rig.fire();
+        assert_eq!(actions(&out), [7]);
+        let v = view(&out);
+        assert_eq!(v.missing, [2]);
+        assert_eq!(v.edges[&2].missing, 1);
+        assert_eq!(v.edges[&1].delivered, 6);
+        // Now it has missed: it is waited for MARGIN × its 1 ms delays, no longer.
+        let tight = Duration::from_millis(1).mul_f64(MARGIN);
+        assert!(
+            (v.edges[&2].wait_ms - 3.0).abs() < 1e-9,
+            "{:?}",
+            v.edges[&2]
+        );
+        let started = rig.now;
+        rig.step(7);
+        rig.reward(7);
+        rig.gossip(1, 7);
+        assert_eq!(rig.core.wake_at(), Some(started + tight));
+        let out = rig.fire();
+        assert_eq!(actions(&out), [8]);
+        assert_eq!(view(&out).missing, [2]);
+        // Its round-7 message comes 10 ms after the round began: late, never mixed, and
+        // its delay raises the next wait to MARGIN × 10 ms.
+        rig.now = started + Duration::from_millis(10);
+        let out = rig.gossip(2, 7);
+        let v = view(&out);
+        assert_eq!((v.edges[&2].late, v.edges[&2].missing), (1, 2));
+        assert_eq!(v.mixed_from.get(&2), Some(&5));
+        let started = rig.now;
+        rig.step(8);
+        rig.reward(8);
+        rig.gossip(1, 8);
+        assert_eq!(
+            rig.core.wake_at(),
+            Some(started + Duration::from_millis(10).mul_f64(MARGIN))
+        );
+        // Agent 1, clean all along, never waited on: one that delivers ends the round.
+        let out = rig.gossip(2, 8);
+        assert_eq!(actions(&out), [9]);
+        assert!(view(&out).missing.is_empty());
+    }
+
+    #[test]
+    fn adaptive_waits_never_exceed_the_configured_deadline() {
+        let mut rig = adaptive(3, 3, 300);
+        let started = rig.now;
+        rig.step(4);
+        rig.reward(4);
+        // 3 × 300 ms is over the 400 ms deadline: the deadline caps it.
+        assert_eq!(rig.core.wake_at(), Some(started + DEADLINE));
+    }
+
+    #[test]
+    fn in_clock_mode_the_gossip_wait_is_at_most_half_the_period() {
+        let mut rig = Rig::running_with(&spec_with(3, 100, Deadlines::Fixed, 20), 1);
+        let started = rig.now;
+        rig.step(1);
+        rig.reward(1);
+        assert_eq!(
+            rig.core.wake_at(),
+            Some(started + Duration::from_millis(10))
+        );
+    }
+
+    #[test]
+    fn a_round_missing_this_agents_action_is_not_learned_from_and_the_chain_restarts() {
+        let mut rig = Rig::running(3, 100, 3);
+        let steps = rig.core.agent().steps();
+        // Round 3's step says the plant did not get this agent's action (it held it).
+        let mut ev = step(3, 3);
+        if let Event::Plant(PlantMsg::Step { missing, .. }) = &mut ev {
+            missing.push(0);
+        }
+        rig.feed(ev);
+        let out = rig.reward(3);
+        assert!(gossip_to(&out).is_empty(), "nothing learned, nothing sent");
+        assert_eq!(actions(&out), [4], "it acts for the next round at once");
+        let v = view(&out);
+        assert_eq!((v.steps, v.counters.skipped_rounds), (steps, 1));
+        // Round 4 starts the new chain (no transition yet), round 5 learns again.
+        assert!(gossip_to(&rig.round(4)).is_empty());
+        let out = rig.round(5);
+        assert_eq!(view(&out).steps, steps + 1);
+        assert_eq!(view(&out).counters.resyncs, 1);
+    }
+
+    #[test]
+    fn a_step_or_reward_of_a_round_gone_by_is_dropped() {
+        let mut rig = Rig::running(3, 100, 3);
+        // Round 3's step came late, after round 4's (the plant moved on without us).
+        rig.step(4);
+        assert_eq!(actions(&rig.reward(4)), [5]);
+        // Round 3's step and reward come after it: for a round gone by, dropped.
+        let mut out = rig.step(3);
+        out.extend(rig.reward(3));
+        assert!(actions(&out).is_empty());
+        assert_eq!(view(&out).counters.rejected.get("stale"), Some(&2));
+        assert!(rig.core.steps.is_empty() && rig.core.rewards.is_empty());
     }
 }

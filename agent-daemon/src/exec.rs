@@ -9,7 +9,7 @@ use protocol::Keys;
 use protocol::checkpoint;
 use protocol::zenoh::liveliness::LivelinessToken;
 use protocol::zenoh::pubsub::Publisher;
-use protocol::zenoh::qos::CongestionControl;
+use protocol::zenoh::qos::{CongestionControl, Reliability};
 use protocol::zenoh::{self, Wait};
 use runtime::{Executor, Flow, RuntimeError, ZenohResult};
 use tracing::Level;
@@ -34,7 +34,9 @@ pub(crate) struct AgentExec {
 }
 
 /// Per-round messages: dropped rather than queued behind a congested link (the round's
-/// deadlines cover a lost one), and sent at once, not batched.
+/// deadlines cover a lost one), sent at once, not batched, and best-effort, so they ride
+/// the lossy lane where there is one (`protocol::net`): a lost packet is one missing
+/// message, not a retransmission that holds back every later message of the link.
 fn per_round(
     session: &zenoh::Session,
     key: String,
@@ -43,6 +45,7 @@ fn per_round(
     session
         .declare_publisher(key)
         .congestion_control(CongestionControl::Drop)
+        .reliability(Reliability::BestEffort)
         .express(true)
         .wait()
         .zenoh(format!("declare the {what} publisher"))
@@ -58,9 +61,11 @@ impl AgentExec {
         status: Arc<AgentStatus>,
     ) -> Result<Self, RuntimeError> {
         let action_pub = per_round(session, keys.action(me), "action")?;
+        // Telemetry is per round too (dashboards; the next round's replaces a lost one).
         let telemetry_pub = session
             .declare_publisher(keys.telemetry(me))
             .congestion_control(CongestionControl::Drop)
+            .reliability(Reliability::BestEffort)
             .wait()
             .zenoh("declare the telemetry publisher")?;
         Ok(Self {

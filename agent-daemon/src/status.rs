@@ -6,6 +6,7 @@ use std::sync::{Arc, Mutex};
 
 use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::Histogram;
 use prometheus_client::registry::Registry;
 use protocol::{AgentView, Reject, RejectCounters};
@@ -112,6 +113,11 @@ impl runtime::http::Status for AgentStatus {
             ),
             ("resyncs", "Transition chain restarts", c.resyncs),
             (
+                "skipped_rounds",
+                "Rounds not learned from: this agent's action was missing at the plant",
+                c.skipped_rounds,
+            ),
+            (
                 "gossip_timeouts",
                 "Rounds cut short by the gossip deadline",
                 c.gossip_timeouts,
@@ -141,12 +147,55 @@ impl runtime::http::Status for AgentStatus {
             "Messages rejected, by reason",
             rejected,
         );
+        edge_metrics(reg, &v);
         reg.register(
             "netmarl_agent_round_duration_seconds",
             "Round processing time (observation to action)",
             self.round_seconds.clone(),
         );
     }
+}
+
+type Labels = Vec<(String, String)>;
+
+/// Per intended neighbour: its gossip by outcome, the wait armed for it and the 99th
+/// percentile of its arrival delays.
+fn edge_metrics(reg: &mut Registry, v: &AgentView) {
+    let messages = Family::<Labels, Counter<u64>>::default();
+    let wait = Family::<Labels, Gauge<f64, std::sync::atomic::AtomicU64>>::default();
+    let p99 = Family::<Labels, Gauge<f64, std::sync::atomic::AtomicU64>>::default();
+    for (j, e) in &v.edges {
+        let from = ("from".to_owned(), j.to_string());
+        for (outcome, n) in [
+            ("delivered", e.delivered),
+            ("late", e.late),
+            ("missing", e.missing),
+        ] {
+            messages
+                .get_or_create(&vec![
+                    from.clone(),
+                    ("outcome".to_owned(), outcome.to_owned()),
+                ])
+                .inc_by(n);
+        }
+        wait.get_or_create(&vec![from.clone()]).set(e.wait_ms / 1e3);
+        p99.get_or_create(&vec![from]).set(e.delay_p99_ms / 1e3);
+    }
+    reg.register(
+        "netmarl_agent_edge_gossip",
+        "A neighbour's gossip by outcome: delivered in its round, late (after the round closed; also counted missing), missing",
+        messages,
+    );
+    reg.register(
+        "netmarl_agent_edge_wait_seconds",
+        "How long this agent waits for a neighbour's gossip now",
+        wait,
+    );
+    reg.register(
+        "netmarl_agent_edge_delay_p99_seconds",
+        "99th percentile of a neighbour's recent gossip arrival delays",
+        p99,
+    );
 }
 
 /// Counts a message a callback's decoder refused. A malformed or forged message is for
@@ -179,6 +228,16 @@ mod tests {
         view.counters.rounds = 7;
         view.counters.events_dropped = 1;
         view.counters.rejected.insert("stale".into(), 4);
+        view.edges.insert(
+            1,
+            protocol::EdgeCounters {
+                delivered: 5,
+                late: 1,
+                missing: 2,
+                wait_ms: 3.0,
+                delay_p99_ms: 1.0,
+            },
+        );
         let status = AgentStatus::new(view, dropped);
         status.rejects.count(Reject::Stale);
         status.rejects.count(Reject::Malformed);
@@ -205,6 +264,7 @@ mod tests {
             "resyncs_total",
             "gossip_timeouts_total",
             "events_dropped_total",
+            "skipped_rounds_total",
             "degree",
             "round_duration_seconds_count",
         ] {
@@ -217,6 +277,15 @@ mod tests {
             text.contains("netmarl_agent_rounds_total{agent=\"2\"} 7"),
             "{text}"
         );
+        for line in [
+            r#"netmarl_agent_edge_gossip_total{agent="2",from="1",outcome="delivered"} 5"#,
+            r#"netmarl_agent_edge_gossip_total{agent="2",from="1",outcome="late"} 1"#,
+            r#"netmarl_agent_edge_gossip_total{agent="2",from="1",outcome="missing"} 2"#,
+            r#"netmarl_agent_edge_wait_seconds{agent="2",from="1"} 0.003"#,
+            r#"netmarl_agent_edge_delay_p99_seconds{agent="2",from="1"} 0.001"#,
+        ] {
+            assert!(text.contains(line), "{line}: {text}");
+        }
         assert!(
             text.contains(r#"netmarl_agent_rejected_messages_total{agent="2",reason="stale"} 5"#)
                 && text.contains(r#"reason="future"} 0"#),

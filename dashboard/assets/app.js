@@ -129,24 +129,73 @@ function drawPlots() {
 }
 
 const SVG = "http://www.w3.org/2000/svg";
-function drawGraph(topo) {
+const pct = (r) => (r === null || r === undefined) ? "–" : (100 * r).toFixed(1) + " %";
+
+// Loss band of one direction of an edge (what the receiving agent counted over the
+// recent polls): none (no round in the window), ok (under the threshold), lossy
+// (chronically: the dashboard's verdict), bad (lossy and a quarter or more missing).
+function lossBand(d) {
+  if (!d || d.missing_ratio === null) return "none";
+  if (!d.lossy) return "ok";
+  return d.missing_ratio >= 0.25 ? "bad" : "lossy";
+}
+const BAND_COLOUR = { none: "#9ca3af", ok: "#1f9d55", lossy: "#d97706", bad: "#dc2626" };
+// Heavier with more loss, so a lossy edge stands out in a dense graph too.
+const lossWidth = (d) => 0.012 + 0.05 * Math.min(1, (d && d.missing_ratio) || 0);
+
+function describe(d, polls) {
+  if (!d) return "no counts yet";
+  const w = d.window;
+  return `${d.from} → ${d.to}: ${w.delivered} delivered, ${w.missing} missing (${w.late} of them late) in the last ${polls} polls` +
+    ` = ${pct(d.missing_ratio)} missing${d.lossy ? " — LOSSY" : ""}; since start ${d.total.delivered} / ${d.total.late} / ${d.total.missing};` +
+    ` wait ${fmt(d.wait_ms, 1)} ms, delay p99 ${fmt(d.delay_p99_ms, 1)} ms`;
+}
+
+function drawGraph(topo, loss) {
   const svg = $("graph");
   while (svg.firstChild) svg.removeChild(svg.firstChild);
   const n = topo.nodes.length;
   const pos = topo.nodes.map((i) => [Math.sin(2 * Math.PI * i / n), -Math.cos(2 * Math.PI * i / n)]);
   const alive = new Set(topo.alive);
-  for (const e of topo.edges) {
-    const l = document.createElementNS(SVG, "line");
-    l.setAttribute("x1", pos[e.a][0]); l.setAttribute("y1", pos[e.a][1]);
-    l.setAttribute("x2", pos[e.b][0]); l.setAttribute("y2", pos[e.b][1]);
-    l.setAttribute("class", "edge " + e.state);
-    const style = { live: ["#1f9d55", "none"], partial: ["#d97706", "0.06 0.03"], cut: ["#dc2626", "0.03 0.04"] }[e.state] || ["#999", "none"];
-    l.setAttribute("stroke", style[0]); l.setAttribute("stroke-dasharray", style[1]);
-    l.setAttribute("stroke-width", e.state === "live" ? 0.018 : 0.014);
+  const dir = new Map(loss.edges.map((d) => [d.from + ">" + d.to, d]));
+  // Last round's edges, then every chronically lossy pair that is not among them.
+  const pairs = new Map(topo.edges.map((e) => [e.a + "-" + e.b, { a: e.a, b: e.b, state: e.state }]));
+  for (const d of loss.edges) {
+    if (!d.lossy) continue;
+    const a = Math.min(d.from, d.to), b = Math.max(d.from, d.to);
+    if (!pairs.has(a + "-" + b)) pairs.set(a + "-" + b, { a, b, state: "earlier" });
+  }
+  const dash = { live: "none", partial: "0.06 0.03", cut: "0.03 0.04", earlier: "0.01 0.03" };
+  let lossy = 0;
+  for (const e of pairs.values()) {
+    const g = document.createElementNS(SVG, "g");
+    g.setAttribute("class", "edge " + e.state);
+    g.dataset.a = e.a; g.dataset.b = e.b;
+    const mid = [(pos[e.a][0] + pos[e.b][0]) / 2, (pos[e.a][1] + pos[e.b][1]) / 2];
+    // Each half shows what the agent at its end received from the other one.
+    const lines = [];
+    for (const [to, from] of [[e.a, e.b], [e.b, e.a]]) {
+      const d = dir.get(from + ">" + to);
+      const band = lossBand(d);
+      if (d && d.lossy) lossy++;
+      const l = document.createElementNS(SVG, "line");
+      l.setAttribute("x1", pos[to][0]); l.setAttribute("y1", pos[to][1]);
+      l.setAttribute("x2", mid[0]); l.setAttribute("y2", mid[1]);
+      l.setAttribute("class", "half " + band);
+      l.dataset.from = from; l.dataset.to = to;
+      l.dataset.missingRatio = d && d.missing_ratio !== null ? String(d.missing_ratio) : "";
+      l.setAttribute("stroke", BAND_COLOUR[band]);
+      l.setAttribute("stroke-width", lossWidth(d));
+      l.setAttribute("stroke-dasharray", dash[e.state] || "none");
+      if (e.state === "earlier") l.setAttribute("stroke-opacity", "0.6");
+      g.appendChild(l);
+      lines.push(describe(d, loss.window_polls));
+    }
     const t = document.createElementNS(SVG, "title");
-    t.textContent = `${e.a} – ${e.b}: ${e.state}`;
-    l.appendChild(t);
-    svg.appendChild(l);
+    const state = { live: "both heard", partial: "heard one way", cut: "intended, neither heard", earlier: "not in last round's graph" }[e.state] || e.state;
+    t.textContent = `${e.a} – ${e.b} (last round: ${state})\n` + lines.join("\n");
+    g.appendChild(t);
+    svg.appendChild(g);
   }
   const r = Math.min(0.12, 1.6 / Math.max(n, 1));
   for (const i of topo.nodes) {
@@ -165,7 +214,47 @@ function drawGraph(topo) {
     svg.appendChild(g);
   }
   svg.dataset.nodes = String(n);
-  svg.dataset.edges = String(topo.edges.length);
+  svg.dataset.edges = String(pairs.size);
+  svg.dataset.lossy = String(lossy);
+  $("loss-window").textContent = `${loss.window_polls} state polls`;
+  $("loss-threshold").textContent = pct(loss.lossy_ratio);
+}
+
+// The directed edges, worst first (the lossy ones, then by missing ratio).
+const EDGE_ROWS = 12;
+function drawEdgeTable(loss) {
+  const body = $("edges").querySelector("tbody");
+  body.textContent = "";
+  const sorted = loss.edges.slice().sort((x, y) =>
+    (y.lossy - x.lossy) || ((y.missing_ratio ?? -1) - (x.missing_ratio ?? -1)) || (x.to - y.to) || (x.from - y.from));
+  for (const d of sorted.slice(0, EDGE_ROWS)) {
+    const tr = document.createElement("tr");
+    tr.className = lossBand(d);
+    tr.dataset.from = d.from; tr.dataset.to = d.to;
+    const cells = [`${d.from} → ${d.to}`, d.window.delivered + d.window.missing, d.window.delivered,
+      d.window.late, d.window.missing, pct(d.missing_ratio), d.lossy ? "lossy" : "",
+      `${d.total.delivered} / ${d.total.late} / ${d.total.missing}`, fmt(d.wait_ms, 1), fmt(d.delay_p99_ms, 1)];
+    cells.forEach((v) => {
+      const td = document.createElement("td");
+      td.textContent = String(v);
+      tr.appendChild(td);
+    });
+    body.appendChild(tr);
+  }
+  const lossy = loss.edges.filter((d) => d.lossy).length;
+  const more = Math.max(0, sorted.length - EDGE_ROWS);
+  $("edges-caption").textContent = `Gossip per edge, from → to as the receiving agent counted it over the last ${loss.window_polls} state polls: ` +
+    `${lossy} of ${loss.edges.length} directed edges lossy (≥ ${pct(loss.lossy_ratio)} of at least ${loss.min_rounds} rounds missing)` +
+    (more ? `; ${more} more not shown` : "");
+}
+
+function drawClock(clock) {
+  $("st-clock").hidden = !clock;
+  if (!clock) return;
+  $("st-period").textContent = String(clock.period_ms);
+  $("st-tps").textContent = fmt(clock.ticks_per_second, 1);
+  $("st-p50").textContent = fmt(clock.tick_p50_ms, 1);
+  $("st-p99").textContent = fmt(clock.tick_p99_ms, 1);
 }
 
 function drawTable(rows) {
@@ -191,7 +280,8 @@ function drawTable(rows) {
 
 async function refresh() {
   try {
-    const [run, agents, topo] = await Promise.all([getJson("/api/v1/run"), getJson("/api/v1/agents"), getJson("/api/v1/topology")]);
+    const [run, agents, topo, loss] = await Promise.all([getJson("/api/v1/run"), getJson("/api/v1/agents"),
+      getJson("/api/v1/topology"), getJson("/api/v1/edges")]);
     $("st-conn").hidden = true;
     $("run-id").textContent = `run ${run.run} · N = ${run.n} · ${run.spec.config.critic} critic · ${run.spec.config.actor} actor · ${run.spec.config.weights} weights · topology ${run.spec.config.topology}`;
     $("st-round").textContent = run.round ?? "–";
@@ -202,7 +292,9 @@ async function refresh() {
     $("st-alive").textContent = `${run.agents_alive}/${run.agents_expected}`;
     $("st-dis").textContent = fmtSci(run.disagreement);
     $("st-paused").hidden = !run.paused;
-    drawGraph(topo);
+    drawClock(run.clock);
+    drawGraph(topo, loss);
+    drawEdgeTable(loss);
     drawTable(agents);
   } catch (e) {
     $("st-conn").hidden = false;

@@ -24,6 +24,7 @@ use utoipa_axum::routes;
 
 pub use crate::app::{AppState, Io};
 use crate::db::History;
+use crate::edges::EdgesView;
 use crate::hub::{AgentRow, RunStatus, TopologyView, series_catalogue};
 use crate::peers::PeerError;
 
@@ -111,6 +112,7 @@ pub fn router(state: AppState) -> axum::Router {
         .routes(routes!(get_agents))
         .routes(routes!(get_agent))
         .routes(routes!(get_topology))
+        .routes(routes!(get_edges))
         .routes(routes!(get_history))
         .routes(routes!(pause))
         .routes(routes!(resume))
@@ -163,7 +165,7 @@ async fn healthz() -> &'static str {
     "ok\n"
 }
 
-/// Prometheus metrics (OpenMetrics text): run gauges and per-agent series labelled by `agent`.
+/// Prometheus metrics (OpenMetrics text): run gauges, per-agent series labelled by `agent`, per-edge series labelled by `from` and `to`.
 #[utoipa::path(get, path = "/metrics", responses((status = 200, description = "OpenMetrics 1.0 text exposition", content_type = "application/openmetrics-text")))]
 async fn metrics(State(st): Hs) -> Response {
     runtime::metrics::response(&crate::metrics::registry(&st.hub, &st.io))
@@ -225,6 +227,20 @@ async fn get_agent(State(st): Hs, Path(id): Path<String>) -> Result<Response, Ap
 #[utoipa::path(get, path = "/api/v1/topology", responses((status = 200, body = TopologyView)))]
 async fn get_topology(State(st): Hs) -> Json<TopologyView> {
     Json(st.hub.topology())
+}
+
+/// Gossip loss per directed edge `from -> to`, as the receiving agent `to` counted it:
+/// over the recent state polls (`window`, `missing_ratio`, `late_ratio`, `lossy`) and
+/// since the receiver's process started (`total`).
+///
+/// The window is the last 30 state polls (one a second): an edge is chronically lossy
+/// when at least 10 of its rounds fall in the window and at least 5 % of them closed
+/// without the sender's gossip. A late message was counted missing when its round closed,
+/// so `missing` includes the late ones (a message for a round the receiver skipped is late
+/// with no round closed, so `late` may exceed `missing`).
+#[utoipa::path(get, path = "/api/v1/edges", responses((status = 200, body = EdgesView)))]
+async fn get_edges(State(st): Hs) -> Json<EdgesView> {
+    Json(st.hub.edges())
 }
 
 /// Query of `GET /api/v1/history`.

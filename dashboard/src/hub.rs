@@ -19,6 +19,7 @@ use serde::Serialize;
 use utoipa::ToSchema;
 
 use crate::db::Sample;
+use crate::edges::{EdgeWindow, EdgesView};
 
 /// Agents whose Q estimates are tracked (the paper's Fig. 1b shows 5).
 pub const TRACKED_AGENTS: usize = 5;
@@ -52,6 +53,8 @@ struct Live {
     /// Poll counter at the last sample (a new poll adds a disagreement point).
     last_sampled_poll: u64,
     polls: u64,
+    /// The per-edge gossip counters of the recent polls.
+    edges: EdgeWindow,
 }
 
 /// An agent's state as it arrived, and as `GET /api/v1/agents/{id}` serves it: serialised
@@ -113,12 +116,28 @@ pub struct RunStatus {
     pub plant_alive: bool,
     /// Whether the run is paused.
     pub paused: bool,
+    /// The plant's clock when it ticks on a period (none: barrier rounds, or no status).
+    pub clock: Option<PlantClock>,
     /// Network disagreement `sqrt(1/N sum_i ||w_i - mean w||^2)` at the last state poll.
     pub disagreement: Option<f64>,
     /// Seconds since the last plant status.
     pub plant_status_age_s: Option<f64>,
     /// Seconds since this dashboard started.
     pub uptime_s: f64,
+}
+
+/// The plant's clock in clock mode (`period_ms > 0`): it ticks every period whatever
+/// arrives.
+#[derive(Clone, Debug, PartialEq, Serialize, ToSchema)]
+pub struct PlantClock {
+    /// The period, ms.
+    pub period_ms: u64,
+    /// Ticks per second over the last 100 ticks (the plant's rounds/s).
+    pub ticks_per_second: f64,
+    /// Median tick-to-tick interval over the last ticks, ms.
+    pub tick_p50_ms: f64,
+    /// 99th percentile tick-to-tick interval over the last ticks, ms.
+    pub tick_p99_ms: f64,
 }
 
 /// The globally averaged reward.
@@ -290,6 +309,8 @@ impl Hub {
         let states: Vec<Arc<AgentState>> = views.into_iter().map(AgentState::new).collect();
         let now = Instant::now();
         let mut l = self.live();
+        let poll = l.polls + 1;
+        l.edges.record(poll, states.iter().map(|s| &s.view));
         for s in states {
             l.views.insert(s.view.id, (s, now));
         }
@@ -350,6 +371,14 @@ impl Hub {
             agents_expected: self.n(),
             plant_alive: l.plant_alive,
             paused: plant.is_some_and(|(p, _)| p.paused),
+            clock: plant
+                .filter(|(p, _)| p.period_ms > 0)
+                .map(|(p, _)| PlantClock {
+                    period_ms: p.period_ms,
+                    ticks_per_second: p.rounds_per_second,
+                    tick_p50_ms: p.tick_p50_ms,
+                    tick_p99_ms: p.tick_p99_ms,
+                }),
             disagreement: l.network_disagreement.map(|d| d.0),
             plant_status_age_s: plant.map(|(_, at)| at.elapsed().as_secs_f64()),
             uptime_s: self.started.elapsed().as_secs_f64(),
@@ -436,6 +465,14 @@ impl Hub {
         }
     }
 
+    /// `GET /edges`: every directed edge the recent polls saw, with its gossip counts
+    /// over the window and in total, and whether it is chronically lossy.
+    pub fn edges(&self) -> EdgesView {
+        let l = self.live();
+        l.edges
+            .view(l.polls, |i| l.views.get(&i).map(|(s, _)| &s.view))
+    }
+
     /// The history samples due now: one per series when the plant advanced since the
     /// last call (nothing while paused or before round 0).
     pub fn take_samples(&self) -> Vec<Sample> {
@@ -487,6 +524,7 @@ impl Hub {
             alive: l.alive.clone(),
             telemetry_received: l.telemetry_received,
             network_disagreement: l.network_disagreement,
+            plant: l.plant.as_ref().map(|(p, _)| p.clone()),
         }
     }
 }
@@ -535,6 +573,7 @@ pub(crate) struct MetricsSnapshot {
     pub alive: BTreeSet<usize>,
     pub telemetry_received: u64,
     pub network_disagreement: Option<(f64, f64, u64)>,
+    pub plant: Option<PlantStatusMsg>,
 }
 
 /// The history series the dashboard records, with their units.

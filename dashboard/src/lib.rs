@@ -31,6 +31,7 @@ use tracing::info;
 pub mod api;
 pub mod app;
 pub mod db;
+pub mod edges;
 pub mod hub;
 mod metrics;
 pub mod peers;

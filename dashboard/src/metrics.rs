@@ -1,13 +1,13 @@
 //! `/metrics`: OpenMetrics text (prometheus-client), built per scrape from the picture
-//! and the I/O counters. Per-agent series carry an `agent` label; units are the last
-//! name part.
+//! and the I/O counters. Per-agent series carry an `agent` label, per-edge series `from`
+//! and `to` (the sender and the receiving agent); units are the last name part.
 
 use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::registry::Registry;
 use protocol::TelemetryMsg;
-use runtime::metrics::{counter, gauge_f64};
+use runtime::metrics::{counter, gauge, gauge_f64};
 
 use crate::app::Io;
 use crate::hub::{Hub, MetricsSnapshot};
@@ -27,6 +27,7 @@ pub fn registry(hub: &Hub, io: &Io) -> Registry {
     run_gauges(&mut reg, hub, &snap);
     telemetry_series(&mut reg, &snap.telemetry);
     polled_series(&mut reg, &snap);
+    edge_series(&mut reg, hub);
     reg.register(
         "netmarl_agent_round_duration_seconds",
         "Time from observation to action, per round (from telemetry)",
@@ -83,6 +84,7 @@ fn run_gauges(reg: &mut Registry, hub: &Hub, snap: &MetricsSnapshot) {
     for (name, help, value) in gauges {
         gauge_f64(reg, name, help, value);
     }
+    plant_clock(reg, snap.plant.as_ref());
     let alive = FGauge::default();
     for i in 0..hub.n() {
         alive
@@ -93,6 +95,32 @@ fn run_gauges(reg: &mut Registry, hub: &Hub, snap: &MetricsSnapshot) {
         "netmarl_agent_alive",
         "1 while the agent's liveliness token is seen",
         alive,
+    );
+}
+
+/// The plant's clock as its status reports it (the plant's own `/metrics` has the same
+/// figures as `netmarl_plant_period_seconds` and `netmarl_plant_tick_interval_seconds`):
+/// period 0 in barrier rounds; NaN before a status.
+fn plant_clock(reg: &mut Registry, plant: Option<&protocol::PlantStatusMsg>) {
+    gauge_f64(
+        reg,
+        "netmarl_run_period_seconds",
+        "The plant clock's period (0: barrier rounds)",
+        plant.map_or(f64::NAN, |p| p.period_ms as f64 / 1e3),
+    );
+    let ticks = FGauge::default();
+    for (q, value) in [
+        ("0.5", plant.map(|p| p.tick_p50_ms)),
+        ("0.99", plant.map(|p| p.tick_p99_ms)),
+    ] {
+        ticks
+            .get_or_create(&vec![("quantile".to_owned(), q.to_owned())])
+            .set(value.map_or(f64::NAN, |ms| ms / 1e3));
+    }
+    reg.register(
+        "netmarl_run_tick_interval_seconds",
+        "The plant's tick-to-tick interval quantiles over its last ticks (clock mode; 0 in barrier rounds)",
+        ticks,
     );
 }
 
@@ -186,6 +214,71 @@ fn polled_series(reg: &mut Registry, snap: &MetricsSnapshot) {
         "netmarl_agent_rejected_messages",
         "Messages the agent rejected, by reason (last state poll)",
         rejected,
+    );
+}
+
+/// Per directed edge `from -> to` (as the receiver `to` counted it): the agents' totals
+/// from the last poll, and the dashboard's figures over the recent polls.
+fn edge_series(reg: &mut Registry, hub: &Hub) {
+    let view = hub.edges();
+    let edge = |from: usize, to: usize| {
+        vec![
+            ("from".to_owned(), from.to_string()),
+            ("to".to_owned(), to.to_string()),
+        ]
+    };
+    let totals = FCounter::default();
+    let (missing, late, rounds) = (FGauge::default(), FGauge::default(), FGauge::default());
+    let mut lossy = 0i64;
+    for e in &view.edges {
+        // The agent's own /metrics names these netmarl_agent_edge_gossip{agent, from, outcome}.
+        for (outcome, n) in [
+            ("delivered", e.total.delivered),
+            ("late", e.total.late),
+            ("missing", e.total.missing),
+        ] {
+            let labels = vec![
+                ("agent".to_owned(), e.to.to_string()),
+                ("from".to_owned(), e.from.to_string()),
+                ("outcome".to_owned(), outcome.to_owned()),
+            ];
+            totals.get_or_create(&labels).inc_by(n);
+        }
+        rounds
+            .get_or_create(&edge(e.from, e.to))
+            .set(e.window.rounds() as f64);
+        // An edge without a round in the window has no ratio: no series rather than NaN.
+        if let (Some(m), Some(l)) = (e.missing_ratio, e.late_ratio) {
+            missing.get_or_create(&edge(e.from, e.to)).set(m);
+            late.get_or_create(&edge(e.from, e.to)).set(l);
+        }
+        lossy += i64::from(e.lossy);
+    }
+    reg.register(
+        "netmarl_agent_edge_gossip",
+        "A neighbour's gossip at the agent by outcome: delivered in its round, late (after the round closed; also counted missing), missing (last state poll)",
+        totals,
+    );
+    reg.register(
+        "netmarl_dashboard_edge_window_rounds",
+        "Rounds of the edge from -> to in the recent state polls' window",
+        rounds,
+    );
+    reg.register(
+        "netmarl_dashboard_edge_missing_ratio",
+        "Fraction of the edge's rounds in the window that closed without from's gossip at to (late ones included)",
+        missing,
+    );
+    reg.register(
+        "netmarl_dashboard_edge_late_ratio",
+        "Fraction of the edge's rounds in the window whose gossip came after the round closed",
+        late,
+    );
+    gauge(
+        reg,
+        "netmarl_dashboard_lossy_edges",
+        "Directed edges chronically lossy over the window (enough rounds, missing ratio at least the threshold)",
+        lossy,
     );
 }
 

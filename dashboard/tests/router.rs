@@ -9,13 +9,14 @@ use std::time::Duration;
 use axum::body::Body;
 use axum::http::{Request, StatusCode, header};
 use dashboard::db::History;
+use dashboard::edges::{LOSSY_RATIO, MIN_ROUNDS, WINDOW_POLLS};
 use dashboard::peers::{Offline, PeerError, PeerFuture, Peers};
 use dashboard::states::{MAX_INFLIGHT_QUERIES, MAX_STATE_AGE};
 use dashboard::{AppState, Hub, Io, router};
 use marl_core::RunConfig;
 use protocol::{
-    AgentView, Command, ControlReply, PROTOCOL_VERSION, PlantStatusMsg, RunSpec, TelemetryMsg,
-    Timing,
+    AgentView, Command, ControlReply, EdgeCounters, PROTOCOL_VERSION, PlantStatusMsg, RunSpec,
+    TelemetryMsg, Timing,
 };
 use tokio::sync::Semaphore;
 use tower::ServiceExt;
@@ -65,6 +66,9 @@ fn status(round: u64) -> PlantStatusMsg {
         missing: 0,
         alive: (0..N).collect(),
         paused: false,
+        period_ms: 0,
+        tick_p50_ms: 0.0,
+        tick_p99_ms: 0.0,
     }
 }
 
@@ -237,6 +241,7 @@ async fn every_route_is_in_the_openapi_document_and_answers() {
         "/api/v1/agents",
         "/api/v1/agents/{id}",
         "/api/v1/topology",
+        "/api/v1/edges",
         "/api/v1/history",
         "/api/v1/run/pause",
         "/api/v1/run/resume",
@@ -558,4 +563,225 @@ async fn the_openapi_document_states_the_age_bound_and_headers() {
         headers["Age"].is_object() && headers["x-netmarl-age-ms"].is_object(),
         "{op}"
     );
+}
+
+/// Agent `i`'s polled state after `polls` polls, receiving from each `(j, delivered,
+/// late, missing)` that many per poll.
+fn polled(i: usize, k: usize, polls: u64, per_poll: &[(usize, u64, u64, u64)]) -> AgentView {
+    let mut v = view(i, k, 0);
+    v.counters.rounds = 20 * polls;
+    for &(j, delivered, late, missing) in per_poll {
+        let e = EdgeCounters {
+            delivered: delivered * polls,
+            late: late * polls,
+            missing: missing * polls,
+            wait_ms: 12.5,
+            delay_p99_ms: 3.25,
+        };
+        v.edges.insert(j, e);
+    }
+    v
+}
+
+fn edge(edges: &serde_json::Value, from: usize, to: usize) -> serde_json::Value {
+    edges["edges"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|e| e["from"] == from && e["to"] == to)
+        .unwrap_or_else(|| panic!("no edge {from} -> {to} in {edges}"))
+        .clone()
+}
+
+#[tokio::test]
+async fn a_chronically_lossy_edge_is_flagged_over_the_recent_polls_only() {
+    let st = hub(None);
+    let k = st.hub.k();
+    // Agent 0 gets 20 of 20 rounds from agent 1, 14 of 20 from agent 2 (6 missing, 3 of
+    // them late); agent 1 gets 99 of 100 from agent 0 (1 %: under the threshold).
+    let lossy = [(1, 20, 0, 0), (2, 14, 3, 6)];
+    let healthy = [(0, 99, 0, 1)];
+    for p in 1..=6 {
+        st.hub
+            .on_poll(vec![polled(0, k, p, &lossy), polled(1, k, p, &healthy)]);
+    }
+    let (s, body) = call(&st, get("/api/v1/edges")).await;
+    assert_eq!(s, StatusCode::OK, "{body}");
+    let edges: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(edges["window_polls"], WINDOW_POLLS);
+    assert_eq!(edges["polls"], 6);
+    assert_eq!(edges["edges"].as_array().unwrap().len(), 3);
+    // Five differences between six polls.
+    let bad = edge(&edges, 2, 0);
+    assert_eq!(
+        bad["window"],
+        serde_json::json!({"delivered": 70, "late": 15, "missing": 30})
+    );
+    assert_eq!(bad["missing_ratio"], 0.3);
+    assert_eq!(bad["late_ratio"], 0.15);
+    assert_eq!(bad["lossy"], true);
+    assert_eq!(
+        bad["total"],
+        serde_json::json!({"delivered": 84, "late": 18, "missing": 36})
+    );
+    assert_eq!(
+        (bad["wait_ms"].as_f64(), bad["delay_p99_ms"].as_f64()),
+        (Some(12.5), Some(3.25))
+    );
+    let good = edge(&edges, 1, 0);
+    assert_eq!(
+        (good["missing_ratio"].as_f64(), good["lossy"].as_bool()),
+        (Some(0.0), Some(false))
+    );
+    let almost = edge(&edges, 0, 1);
+    assert_eq!(almost["missing_ratio"], 0.01);
+    assert_eq!(almost["lossy"], false, "1 % is under {LOSSY_RATIO}");
+
+    let (_, metrics) = call(&st, get("/metrics")).await;
+    for line in [
+        r#"netmarl_dashboard_edge_missing_ratio{from="2",to="0"} 0.3"#,
+        r#"netmarl_dashboard_edge_late_ratio{from="2",to="0"} 0.15"#,
+        r#"netmarl_dashboard_edge_missing_ratio{from="1",to="0"} 0.0"#,
+        r#"netmarl_dashboard_edge_missing_ratio{from="0",to="1"} 0.01"#,
+        r#"netmarl_dashboard_edge_window_rounds{from="2",to="0"} 100.0"#,
+        r#"netmarl_agent_edge_gossip_total{agent="0",from="2",outcome="missing"} 36"#,
+        r#"netmarl_agent_edge_gossip_total{agent="0",from="2",outcome="late"} 18"#,
+        r#"netmarl_agent_edge_gossip_total{agent="1",from="0",outcome="delivered"} 594"#,
+        "netmarl_dashboard_lossy_edges 1\n",
+    ] {
+        assert!(metrics.contains(line), "{line} missing from\n{metrics}");
+    }
+
+    // Agent 2's gossip now reaches agent 0 every round: once the lossy polls are older
+    // than the window, the edge is healthy again, though its totals keep the losses.
+    for p in 1..=WINDOW_POLLS {
+        let mut now = polled(0, k, 6 + p, &[(1, 20, 0, 0), (2, 20, 0, 0)]);
+        let e = now.edges.get_mut(&2).unwrap();
+        (e.delivered, e.late, e.missing) = (84 + 20 * p, 18, 36);
+        st.hub.on_poll(vec![now, polled(1, k, 6 + p, &healthy)]);
+    }
+    let (_, body) = call(&st, get("/api/v1/edges")).await;
+    let edges: serde_json::Value = serde_json::from_str(&body).unwrap();
+    let healed = edge(&edges, 2, 0);
+    assert_eq!(healed["missing_ratio"], 0.0, "{healed}");
+    assert_eq!(healed["lossy"], false);
+    assert_eq!(healed["total"]["missing"], 36);
+    let (_, metrics) = call(&st, get("/metrics")).await;
+    assert!(
+        metrics.contains("netmarl_dashboard_lossy_edges 0\n"),
+        "{metrics}"
+    );
+    assert!(metrics.contains(r#"netmarl_dashboard_edge_missing_ratio{from="2",to="0"} 0.0"#));
+}
+
+#[tokio::test]
+async fn an_edge_with_too_few_rounds_in_the_window_is_not_judged() {
+    let st = hub(None);
+    let k = st.hub.k();
+    // Half of agent 3's rounds from agent 4 missing, but only MIN_ROUNDS - 2 rounds.
+    let few = (MIN_ROUNDS - 2) / 2;
+    for p in 1..=2 {
+        st.hub.on_poll(vec![polled(3, k, p, &[(4, few, 0, few)])]);
+    }
+    let (_, body) = call(&st, get("/api/v1/edges")).await;
+    let edges: serde_json::Value = serde_json::from_str(&body).unwrap();
+    let e = edge(&edges, 4, 3);
+    assert_eq!(
+        (e["missing_ratio"].as_f64(), e["lossy"].as_bool()),
+        (Some(0.5), Some(false))
+    );
+    // One poll only: the edge is known, with no round counted and no ratio.
+    let st = hub(None);
+    st.hub.on_poll(vec![polled(3, k, 1, &[(4, 5, 0, 5)])]);
+    let (_, body) = call(&st, get("/api/v1/edges")).await;
+    let edges: serde_json::Value = serde_json::from_str(&body).unwrap();
+    let e = edge(&edges, 4, 3);
+    assert!(e["missing_ratio"].is_null(), "{e}");
+    let (_, metrics) = call(&st, get("/metrics")).await;
+    assert!(
+        !metrics.contains("netmarl_dashboard_edge_missing_ratio{"),
+        "{metrics}"
+    );
+    assert!(metrics.contains(r#"netmarl_dashboard_edge_window_rounds{from="4",to="3"} 0.0"#));
+}
+
+#[tokio::test]
+async fn the_plant_clock_is_shown_in_clock_mode_only() {
+    let st = hub(None);
+    let (_, body) = call(&st, get("/api/v1/run")).await;
+    let run: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert!(
+        run["clock"].is_null(),
+        "barrier rounds have no clock: {run}"
+    );
+    let (_, metrics) = call(&st, get("/metrics")).await;
+    assert!(
+        metrics.contains("netmarl_run_period_seconds 0.0\n"),
+        "{metrics}"
+    );
+    st.hub.on_plant_status(PlantStatusMsg {
+        period_ms: 50,
+        rounds_per_second: 19.75,
+        tick_p50_ms: 50.5,
+        tick_p99_ms: 62.0,
+        ..status(12)
+    });
+    let (_, body) = call(&st, get("/api/v1/run")).await;
+    let run: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(
+        run["clock"],
+        serde_json::json!({"period_ms": 50, "ticks_per_second": 19.75, "tick_p50_ms": 50.5, "tick_p99_ms": 62.0})
+    );
+    let (_, metrics) = call(&st, get("/metrics")).await;
+    for line in [
+        "netmarl_run_period_seconds 0.05\n",
+        "netmarl_run_tick_interval_seconds{quantile=\"0.5\"} 0.0505\n",
+        "netmarl_run_tick_interval_seconds{quantile=\"0.99\"} 0.062\n",
+        "netmarl_run_rounds_per_second 19.75\n",
+    ] {
+        assert!(metrics.contains(line), "{line} missing from\n{metrics}");
+    }
+    // The page has the places the script fills.
+    let (_, page) = call(&st, get("/")).await;
+    for id in [
+        "st-clock",
+        "st-period",
+        "st-tps",
+        "st-p50",
+        "st-p99",
+        "edges",
+        "graph",
+    ] {
+        assert!(page.contains(&format!("id=\"{id}\"")), "{id}");
+    }
+}
+
+#[tokio::test]
+async fn the_openapi_document_states_the_edge_window_and_threshold() {
+    let (_, body) = call(&hub(None), get("/api/v1/openapi.json")).await;
+    let doc: serde_json::Value = serde_json::from_str(&body).unwrap();
+    let op = &doc["paths"]["/api/v1/edges"]["get"];
+    let text = op["description"].as_str().unwrap();
+    let percent = format!("{} %", LOSSY_RATIO * 100.0);
+    for figure in [
+        format!("last {WINDOW_POLLS} state polls"),
+        format!("at least {MIN_ROUNDS} of its rounds"),
+        format!("at least {percent}"),
+    ] {
+        assert!(text.contains(&figure), "{figure:?} not in {text}");
+    }
+    let schema = &doc["components"]["schemas"]["EdgeLoss"]["properties"];
+    for field in [
+        "from",
+        "to",
+        "window",
+        "missing_ratio",
+        "late_ratio",
+        "lossy",
+        "total",
+    ] {
+        assert!(schema[field].is_object(), "EdgeLoss.{field}: {schema}");
+    }
+    let run = &doc["components"]["schemas"]["RunStatus"]["properties"];
+    assert!(run["clock"].is_object(), "{run}");
 }

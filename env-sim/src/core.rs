@@ -12,12 +12,27 @@
 //! ```text
 //! Idle --Start--> Waiting --all ready | start timeout--> (Prompt) --+
 //!                                                                   v
-//!        +--> Paused --Resume--> Collecting{round k until T} --all live answered | T-->
+//!        +--> Paused --Resume--> Collecting{round k until T} --close (below)-->
 //!        |                            ^                                    |
-//!        +-- paused? <-- Pacing <-----+---- step, rewards, Step, status ---+
+//!        +-------- paused? <----------+---- step, rewards, Step, status ---+
 //!                                                     |
 //!                                          round limit: Finished
 //! ```
+//!
+//! Two ways to close a round, by `timing.period_ms`:
+//! - **barrier** (`period_ms = 0`, training): as soon as every live agent answered, or
+//!   once each one that did not has had its own wait (its record, `runtime::deadline`,
+//!   capped by `action_deadline_ms`);
+//! - **clock** (`period_ms = P > 0`, a field plant): at ticks P ms apart on the plant's
+//!   clock, whatever arrived. A tick that comes more than a period late skips the grid
+//!   points it missed (counted as overruns), so the plant never runs rounds back to back.
+//!
+//! **A missing action is held**: for a live agent whose action was lost or late, the
+//! plant applies its last applied action and policy mean (zero-order hold, what an
+//! actuator does when a command does not come; 0 if none was applied since this process
+//! started); for an agent whose liveliness is gone, 0 (a dead controller's actuator goes to
+//! its rest value rather than holding a stale command indefinitely). The Step lists both
+//! as missing.
 //!
 //! **Invariant: an action is applied only in the round it names.** The window is
 //! `[round, round]` for the round being (or next to be) collected; anything else is
@@ -30,9 +45,10 @@ use std::time::Duration;
 use marl_core::ConfigError;
 use marl_core::env::{Environment, Plant};
 use protocol::{
-    ActionMsg, ControlReply, PROTOCOL_VERSION, PlantMsg, PlantStatusMsg, Reject, RewardMsg,
-    RunSpec, Timing,
+    ActionMsg, ControlReply, EdgeCounters, PROTOCOL_VERSION, PlantMsg, PlantStatusMsg, Reject,
+    RewardMsg, RunSpec, Timing,
 };
+use runtime::deadline::{DelayWindow, PLANT_FLOOR_CLEAN, PeerRecord};
 use runtime::{Core, Input};
 use serde::{Deserialize, Serialize};
 
@@ -47,6 +63,8 @@ pub const PAUSED_STATUS_EVERY: Duration = Duration::from_secs(1);
 pub const PROGRESS_EVERY: Duration = Duration::from_secs(1);
 /// Scheduling slack past the action deadline before a round counts as over it.
 pub const DEADLINE_SLACK: Duration = Duration::from_millis(50);
+/// Tick-to-tick intervals the percentiles of a clock-driven plant are taken over.
+pub const TICK_WINDOW: usize = 1000;
 
 /// What the plant checkpoints.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -86,7 +104,7 @@ pub struct PlantView {
     pub mean_reward_running: f64,
     /// Whether the run is paused (`control` queryable).
     pub paused: bool,
-    /// Missing actions (actuator read 0), total.
+    /// Missing actions (the last applied one held), total.
     pub missing_actions: u64,
     /// Missing actions in the last round.
     pub last_missing: usize,
@@ -106,6 +124,22 @@ pub struct PlantView {
     pub restored_round: Option<u64>,
     /// Whether `rounds` were all run.
     pub finished: bool,
+    /// Per agent, how its actions fared (delivered / late / missing) and how long the
+    /// plant waits for it now.
+    #[serde(default)]
+    pub actions: BTreeMap<usize, EdgeCounters>,
+    /// The clock's period, ms (0: barrier rounds).
+    #[serde(default)]
+    pub period_ms: u64,
+    /// Median tick-to-tick interval over the last ticks, ms (clock mode).
+    #[serde(default)]
+    pub tick_p50_ms: f64,
+    /// 99th percentile tick-to-tick interval over the last ticks, ms (clock mode).
+    #[serde(default)]
+    pub tick_p99_ms: f64,
+    /// Ticks that came more than a period late (grid points skipped).
+    #[serde(default)]
+    pub overruns: u64,
 }
 
 /// Actions the core refused because of their round (the decoder's own rejections are
@@ -257,15 +291,16 @@ pub enum Command {
     Finished,
 }
 
-/// "Collecting the actions of round `round` until `deadline`": explicit, so that a
-/// clock-driven plant or an adaptive deadline only changes how it is armed.
+/// "Collecting the actions of round `round` until `deadline`".
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Collecting {
     /// The round whose actions are collected.
     pub round: u64,
-    /// When collection began (the round's start, for the wait and the pacing).
+    /// When collection began (the round's start; action delays count from here).
     pub started: Duration,
-    /// When a missing action reads 0.
+    /// The latest the round closes: `started + action_deadline_ms` (barrier), the tick
+    /// (clock). Under adaptive deadlines a barrier round closes earlier, once every live
+    /// agent answered or had its own wait.
     pub deadline: Duration,
 }
 
@@ -286,11 +321,6 @@ pub enum Phase {
     },
     /// Collecting a round's actions.
     Collecting(Collecting),
-    /// The next round may not start before `until` (`period_ms`).
-    Pacing {
-        /// The next round's earliest start.
-        until: Duration,
-    },
     /// The round limit was reached (checkpointed).
     Finished,
     /// Stopped by [`Event::Shutdown`] (checkpointed).
@@ -335,8 +365,20 @@ pub struct PlantCore {
     paused: bool,
     alive: BTreeSet<usize>,
     ready: BTreeSet<usize>,
-    /// The actions of `round`, by agent (latest wins).
-    actions: Vec<Option<ActionMsg>>,
+    /// The actions of `round`, by agent (latest wins), with when each arrived.
+    actions: Vec<Option<(ActionMsg, Duration)>>,
+    /// Each agent's last applied action and mean (held when its action is missing).
+    held: Vec<(f64, f64)>,
+    /// Each agent's record of action delays.
+    records: Vec<PeerRecord>,
+    /// When the wait for each agent's action ends in the open round (barrier mode).
+    until: Vec<Duration>,
+    /// The last closed round and when it started (late actions are judged against it).
+    closed: Option<(u64, Duration)>,
+    /// Clock mode: the next tick, and when the last one fired (none after a pause).
+    next_tick: Option<Duration>,
+    last_tick: Option<Duration>,
+    ticks: DelayWindow,
     windows: Windows,
     view: PlantView,
     rejects: WindowRejects,
@@ -366,6 +408,7 @@ impl PlantCore {
         let view = PlantView {
             run: spec.run.clone(),
             n,
+            period_ms: spec.timing.period_ms,
             round: ck.round,
             s: ck.plant.state(),
             restored_round,
@@ -391,6 +434,13 @@ impl PlantCore {
             alive: BTreeSet::new(),
             ready: BTreeSet::new(),
             actions: vec![None; n],
+            held: vec![(0.0, 0.0); n],
+            records: vec![PeerRecord::default(); n],
+            until: vec![Duration::ZERO; n],
+            closed: None,
+            next_tick: None,
+            last_tick: None,
+            ticks: DelayWindow::new(TICK_WINDOW),
             windows: Windows::default(),
             view,
             rejects: WindowRejects::default(),
@@ -456,8 +506,9 @@ impl PlantCore {
     fn on_timer(&mut self, now: Duration, out: &mut Vec<Command>) {
         match self.phase {
             Phase::Waiting { .. } => self.check_start(now, out),
-            Phase::Collecting(c) if now >= c.deadline => self.close_round(now, c, out),
-            Phase::Pacing { until } if now >= until => self.begin_round(now, out),
+            Phase::Collecting(c) if self.close_at(&c).is_some_and(|t| now >= t) => {
+                self.close_round(now, c, out);
+            }
             Phase::Paused { status_at } if now >= status_at => {
                 out.push(Command::Status(self.status()));
                 self.phase = Phase::Paused {
@@ -515,21 +566,46 @@ impl PlantCore {
             self.phase = Phase::Paused {
                 status_at: now + PAUSED_STATUS_EVERY,
             };
+            // The clock starts again at the resume: the pause is not a tick interval.
+            self.next_tick = None;
+            self.last_tick = None;
             return;
+        }
+        let deadline = match self.period() {
+            Some(p) => *self.next_tick.get_or_insert(now + p),
+            None => now + Duration::from_millis(self.timing.action_deadline_ms),
+        };
+        let cap = Duration::from_millis(self.timing.action_deadline_ms);
+        for (until, rec) in self.until.iter_mut().zip(&self.records) {
+            *until = (now + rec.wait(self.timing.deadlines, cap, PLANT_FLOOR_CLEAN)).min(deadline);
         }
         let c = Collecting {
             round: self.round,
             started: now,
-            deadline: self.action_deadline(now),
+            deadline,
         };
         self.phase = Phase::Collecting(c);
-        // Actions that came while pacing or paused may complete the round at once.
+        // Actions that came while paused may complete the round at once.
         self.close_if_complete(now, out);
     }
 
-    /// When a round collected from `started` stops waiting for actions.
-    fn action_deadline(&self, started: Duration) -> Duration {
-        started + Duration::from_millis(self.timing.action_deadline_ms)
+    /// The clock's period (clock mode), or `None` (barrier rounds).
+    fn period(&self) -> Option<Duration> {
+        (self.timing.period_ms > 0).then(|| Duration::from_millis(self.timing.period_ms))
+    }
+
+    /// When the round `c` closes if no further action comes: the tick (clock); else the
+    /// latest wait among the live agents that have not answered, or the round's deadline
+    /// while no agent is alive; `None` once every live agent answered.
+    fn close_at(&self, c: &Collecting) -> Option<Duration> {
+        if self.period().is_some() || self.alive.is_empty() {
+            return Some(c.deadline);
+        }
+        self.alive
+            .iter()
+            .filter(|&&j| self.actions[j].is_none())
+            .map(|&j| self.until[j])
+            .max()
     }
 
     fn on_action(&mut self, now: Duration, msg: ActionMsg, out: &mut Vec<Command>) {
@@ -542,10 +618,13 @@ impl PlantCore {
             Reject::Future
         } else {
             let agent = msg.agent;
-            self.actions[agent] = Some(msg);
+            self.actions[agent] = Some((msg, now));
             self.close_if_complete(now, out);
             return;
         };
+        if reason == Reject::Stale {
+            self.late(now, &msg);
+        }
         let count = match reason {
             Reject::Stale => &mut self.rejects.stale,
             _ => &mut self.rejects.future,
@@ -601,33 +680,62 @@ impl PlantCore {
         }
     }
 
-    /// Closes the round being collected once every live agent answered it (with no agent
-    /// alive, the round waits for its deadline).
+    /// An action for the round just closed (or an older one): late on its agent's edge,
+    /// and in its record when it is for the round just closed.
+    fn late(&mut self, now: Duration, msg: &ActionMsg) {
+        let edge = self.view.actions.entry(msg.agent).or_default();
+        edge.late += 1;
+        if let Some((round, started)) = self.closed.filter(|(r, _)| *r == msg.round) {
+            debug_assert_eq!(round, msg.round);
+            let rec = &mut self.records[msg.agent];
+            rec.late(now.saturating_sub(started));
+            edge.delay_p99_ms = millis(rec.p99());
+        }
+    }
+
+    /// Closes the round being collected once it is due (barrier mode: every live agent
+    /// answered or had its wait; a clock-driven round waits for its tick).
     fn close_if_complete(&mut self, now: Duration, out: &mut Vec<Command>) {
         let Phase::Collecting(c) = self.phase else {
             return;
         };
-        let complete =
-            !self.alive.is_empty() && self.alive.iter().all(|&j| self.actions[j].is_some());
-        if complete {
+        if self.period().is_none() && self.close_at(&c).is_none_or(|t| now >= t) {
             self.close_round(now, c, out);
         }
     }
 
-    /// The joint action of the round: every agent's action, 0 (and mean 0) for a missing
-    /// one, and who was missing.
-    fn joint_action(&mut self) -> (Vec<f64>, Vec<f64>, Vec<usize>) {
+    /// The joint action of round `c`: every agent's action, the held one for a missing
+    /// agent, and who was missing; feeds each agent's record and counters.
+    fn joint_action(&mut self, c: &Collecting) -> (Vec<f64>, Vec<f64>, Vec<usize>) {
         let mut actions = vec![0.0; self.n];
         let mut means = vec![0.0; self.n];
         let mut missing = Vec::new();
-        for (i, got) in self.actions.iter_mut().enumerate() {
-            match got.take() {
-                Some(m) => {
-                    actions[i] = m.a;
-                    means[i] = m.eta;
+        let cap = Duration::from_millis(self.timing.action_deadline_ms);
+        for i in 0..self.n {
+            let edge = self.view.actions.entry(i).or_default();
+            let rec = &mut self.records[i];
+            match self.actions[i].take() {
+                Some((m, at)) => {
+                    self.held[i] = (m.a, m.eta);
+                    edge.delivered += 1;
+                    rec.arrived(at.saturating_sub(c.started));
                 }
-                None => missing.push(i),
+                None => {
+                    missing.push(i);
+                    edge.missing += 1;
+                    // An agent known gone is not a lossy link; its record is kept.
+                    if self.alive.contains(&i) {
+                        rec.missed();
+                    }
+                }
             }
+            // Lost or late from a live agent: hold; from one gone: its safe value, 0.
+            if !self.alive.contains(&i) {
+                self.held[i] = (0.0, 0.0);
+            }
+            (actions[i], means[i]) = self.held[i];
+            edge.wait_ms = millis(rec.wait(self.timing.deadlines, cap, PLANT_FLOOR_CLEAN));
+            edge.delay_p99_ms = millis(rec.p99());
         }
         (actions, means, missing)
     }
@@ -638,7 +746,8 @@ impl PlantCore {
         debug_assert_eq!(c.round, self.round, "collecting the open round");
         let waited = now.saturating_sub(c.started);
         out.push(Command::ActionWait(waited));
-        let (actions, means, missing) = self.joint_action();
+        self.closed = Some((c.round, c.started));
+        let (actions, means, missing) = self.joint_action(&c);
         let step = self.plant.step(&self.env, &actions);
         let rbar = step.rewards.iter().sum::<f64>() / self.n as f64;
         self.reward_sum += rbar;
@@ -673,12 +782,29 @@ impl PlantCore {
             self.finish(out);
             return;
         }
-        let until = c.started + Duration::from_millis(self.timing.period_ms);
-        if until > now {
-            self.phase = Phase::Pacing { until };
-        } else {
-            self.begin_round(now, out);
+        if let Some(p) = self.period() {
+            self.tick(now, c.deadline, p);
         }
+        self.begin_round(now, out);
+    }
+
+    /// Clock mode, after the tick due at `due` fired at `now`: the interval since the last
+    /// tick, and the next tick on the grid (skipping the points already past).
+    fn tick(&mut self, now: Duration, due: Duration, p: Duration) {
+        if let Some(last) = self.last_tick {
+            self.ticks.push(now.saturating_sub(last));
+            self.view.tick_p50_ms = millis(self.ticks.quantile(0.5));
+            self.view.tick_p99_ms = millis(self.ticks.quantile(0.99));
+        }
+        self.last_tick = Some(now);
+        let mut next = due + p;
+        if next <= now {
+            let behind = (now - due).as_nanos() / p.as_nanos().max(1);
+            let skipped = behind as u32;
+            self.view.overruns += u64::from(skipped);
+            next = due + p * (skipped + 1);
+        }
+        self.next_tick = Some(next);
     }
 
     /// The view after a round (the round counter already moved on).
@@ -710,7 +836,10 @@ impl PlantCore {
         v.wait_ms_sum += waited_ms;
         v.elapsed_s = now.saturating_sub(w.run_started).as_secs_f64();
         // A small slack covers scheduling; anything beyond it is a bug worth seeing.
-        if waited > Duration::from_millis(self.timing.action_deadline_ms) + DEADLINE_SLACK {
+        let barrier = self.timing.period_ms == 0;
+        if barrier
+            && waited > Duration::from_millis(self.timing.action_deadline_ms) + DEADLINE_SLACK
+        {
             v.rounds_over_deadline += 1;
         }
         self.dirty = true;
@@ -763,8 +892,15 @@ impl PlantCore {
             missing: v.last_missing,
             alive: v.alive.clone(),
             paused: v.paused,
+            period_ms: v.period_ms,
+            tick_p50_ms: v.tick_p50_ms,
+            tick_p99_ms: v.tick_p99_ms,
         }
     }
+}
+
+fn millis(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
 }
 
 fn set(s: &mut BTreeSet<usize>, agent: usize, up: bool) {
@@ -793,8 +929,7 @@ impl Core for PlantCore {
         match self.phase {
             Phase::Waiting { start_by } => Some(start_by),
             Phase::Paused { status_at } => Some(status_at),
-            Phase::Collecting(c) => Some(c.deadline),
-            Phase::Pacing { until } => Some(until),
+            Phase::Collecting(c) => self.close_at(&c),
             Phase::Idle | Phase::Finished | Phase::Stopped => None,
         }
     }

@@ -62,9 +62,13 @@ impl Pending {
 }
 
 /// The plant's publishers, declared once (zenoh then resolves each key and caches its
-/// routes once, instead of on every put).
+/// routes once, instead of on every put). Per-round ones are best-effort (the lossy lane,
+/// `protocol::net`); the `Prompt`, which starts every agent's chain, is reliable.
 pub(crate) struct Publishers {
+    /// `Step` on the `plant` key, every round: best-effort.
     pub(crate) plant: Publisher<'static>,
+    /// `Prompt` on the `plant` key, at a start: reliable.
+    pub(crate) prompt: Publisher<'static>,
     pub(crate) status: Publisher<'static>,
     /// Agent i's reward publisher at index i.
     pub(crate) rewards: Vec<Publisher<'static>>,
@@ -80,11 +84,21 @@ impl Publishers {
             session
                 .declare_publisher(key)
                 .congestion_control(zenoh::qos::CongestionControl::Drop)
+                .reliability(zenoh::qos::Reliability::BestEffort)
                 .express(true)
         };
         let plant = declare(keys.plant())
             .await
             .zenoh("declare publisher plant")?;
+        // Reliable, and still never blocking the plant on a congested link: a Prompt
+        // dropped after 20 ms of full queues costs one action deadline, as a lost Step.
+        let prompt = session
+            .declare_publisher(keys.plant())
+            .congestion_control(zenoh::qos::CongestionControl::Drop)
+            .reliability(zenoh::qos::Reliability::Reliable)
+            .express(true)
+            .await
+            .zenoh("declare publisher plant (prompt)")?;
         let status = declare(keys.plant_status())
             .await
             .zenoh("declare publisher plant status")?;
@@ -98,6 +112,7 @@ impl Publishers {
         }
         Ok(Self {
             plant,
+            prompt,
             status,
             rewards,
         })
@@ -108,6 +123,10 @@ impl Publishers {
             .undeclare()
             .await
             .zenoh("undeclare publisher plant")?;
+        self.prompt
+            .undeclare()
+            .await
+            .zenoh("undeclare publisher plant (prompt)")?;
         self.status
             .undeclare()
             .await

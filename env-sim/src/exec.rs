@@ -4,9 +4,9 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use protocol::checkpoint;
 use protocol::zenoh::Wait;
 use protocol::zenoh::pubsub::Publisher;
+use protocol::{PlantMsg, checkpoint};
 use runtime::{Executor, Flow, RuntimeError, ZenohResult};
 use tracing::{debug, info, warn};
 
@@ -29,7 +29,13 @@ impl Executor<Command> for Exec {
 
     fn execute(&mut self, command: Command) -> Result<Flow, RuntimeError> {
         match command {
-            Command::Plant(msg) => put(&self.pubs.plant, protocol::encode_round(&msg), "plant")?,
+            Command::Plant(msg) => {
+                let publisher = match msg {
+                    PlantMsg::Prompt { .. } => &self.pubs.prompt,
+                    PlantMsg::Step { .. } => &self.pubs.plant,
+                };
+                put(publisher, protocol::encode_round(&msg), "plant")?
+            }
             Command::Reward(msg) => {
                 let publisher = &self.pubs.rewards[msg.agent];
                 put(publisher, protocol::encode_round(&msg), "reward")?

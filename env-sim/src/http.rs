@@ -3,6 +3,11 @@
 
 use std::sync::Mutex;
 
+use std::sync::atomic::AtomicU64;
+
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::Histogram;
 use prometheus_client::registry::Registry;
 use protocol::RejectCounters;
@@ -56,7 +61,7 @@ impl runtime::http::Status for PlantStatus {
         counter(
             reg,
             "netmarl_plant_missing_actions",
-            "Actions missing at the deadline (actuator read 0)",
+            "Actions missing when their round closed (the last applied one held)",
             v.missing_actions,
         );
         counter(
@@ -76,7 +81,72 @@ impl runtime::http::Status for PlantStatus {
             "Time spent collecting a round's actions",
             self.wait_seconds.clone(),
         );
+        clock_metrics(reg, v);
+        action_metrics(reg, v);
     }
+}
+
+type Labels = Vec<(String, String)>;
+type FloatGauge = Gauge<f64, AtomicU64>;
+
+/// The clock's period and its tick-to-tick intervals (zero in barrier mode).
+fn clock_metrics(reg: &mut Registry, v: &crate::core::PlantView) {
+    let period = FloatGauge::default();
+    period.set(v.period_ms as f64 / 1e3);
+    reg.register(
+        "netmarl_plant_period_seconds",
+        "The plant clock's period (0: barrier rounds)",
+        period,
+    );
+    let ticks = Family::<Labels, FloatGauge>::default();
+    for (q, ms) in [("0.5", v.tick_p50_ms), ("0.99", v.tick_p99_ms)] {
+        ticks
+            .get_or_create(&vec![("quantile".to_owned(), q.to_owned())])
+            .set(ms / 1e3);
+    }
+    reg.register(
+        "netmarl_plant_tick_interval_seconds",
+        "Tick-to-tick interval quantiles over the last ticks (clock mode)",
+        ticks,
+    );
+    counter(
+        reg,
+        "netmarl_plant_overruns",
+        "Ticks that came more than a period late (grid points skipped)",
+        v.overruns,
+    );
+}
+
+/// Per agent: its actions by outcome and the wait armed for it.
+fn action_metrics(reg: &mut Registry, v: &crate::core::PlantView) {
+    let messages = Family::<Labels, Counter<u64>>::default();
+    let wait = Family::<Labels, FloatGauge>::default();
+    for (i, e) in &v.actions {
+        let agent = ("agent".to_owned(), i.to_string());
+        for (outcome, n) in [
+            ("delivered", e.delivered),
+            ("late", e.late),
+            ("missing", e.missing),
+        ] {
+            messages
+                .get_or_create(&vec![
+                    agent.clone(),
+                    ("outcome".to_owned(), outcome.to_owned()),
+                ])
+                .inc_by(n);
+        }
+        wait.get_or_create(&vec![agent]).set(e.wait_ms / 1e3);
+    }
+    reg.register(
+        "netmarl_plant_agent_actions",
+        "An agent's actions by outcome: delivered in their round, late (after it closed; also counted missing), missing",
+        messages,
+    );
+    reg.register(
+        "netmarl_plant_agent_wait_seconds",
+        "How long the plant waits for an agent's action now",
+        wait,
+    );
 }
 
 #[cfg(test)]
@@ -98,6 +168,22 @@ mod tests {
                 rounds_run: 7,
                 missing_actions: 2,
                 round: 9,
+                period_ms: 20,
+                tick_p50_ms: 20.0,
+                tick_p99_ms: 21.5,
+                overruns: 1,
+                actions: [(
+                    1,
+                    protocol::EdgeCounters {
+                        delivered: 6,
+                        late: 1,
+                        missing: 1,
+                        wait_ms: 4.0,
+                        delay_p99_ms: 1.0,
+                    },
+                )]
+                .into_iter()
+                .collect(),
                 ..PlantView::default()
             },
             rejects: WindowRejects {
@@ -114,6 +200,13 @@ mod tests {
             "netmarl_plant_rejected_messages_total 5",
             "netmarl_plant_round 9",
             "netmarl_plant_action_wait_seconds_count 1",
+            "netmarl_plant_period_seconds 0.02",
+            r#"netmarl_plant_tick_interval_seconds{quantile="0.5"} 0.02"#,
+            r#"netmarl_plant_tick_interval_seconds{quantile="0.99"} 0.0215"#,
+            "netmarl_plant_overruns_total 1",
+            r#"netmarl_plant_agent_actions_total{agent="1",outcome="late"} 1"#,
+            r#"netmarl_plant_agent_actions_total{agent="1",outcome="delivered"} 6"#,
+            r#"netmarl_plant_agent_wait_seconds{agent="1"} 0.004"#,
         ]
         .into_iter()
         .filter(|line| !text.contains(line))

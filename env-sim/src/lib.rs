@@ -29,7 +29,6 @@ use runtime::data_dir::DataDir;
 use runtime::session::{Network, SessionHandle};
 use runtime::{Clock, Core, Ended, Executor, Flow, Input, RuntimeError};
 use thiserror::Error;
-use tokio::sync::mpsc;
 use tracing::info;
 
 pub mod core;
@@ -184,7 +183,7 @@ async fn serve(
 async fn drive(
     core: &mut PlantCore,
     exec: &mut Exec,
-    rx: &mut mpsc::Receiver<Event>,
+    rx: &mut runtime::events::EventReceiver<Event>,
     shutdown: impl Future<Output = ()>,
 ) -> Result<(), RuntimeError> {
     let clock = Clock::new();

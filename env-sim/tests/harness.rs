@@ -26,6 +26,7 @@ fn spec() -> RunSpec {
             action_deadline_ms: 25,
             period_ms: 0,
             start_timeout_ms: 500,
+            deadlines: protocol::Deadlines::Fixed,
         },
         checkpoint_every: 50,
     }

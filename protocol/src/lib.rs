@@ -14,12 +14,12 @@ pub mod wire;
 
 pub use keys::Keys;
 pub use net::{NetOptions, SpecError, fetch_spec, zenoh_config};
-pub use view::{AgentView, Counters, decode_state};
+pub use view::{AgentView, Counters, EdgeCounters, decode_state};
 pub use wire::{
-    ActionMsg, BadSpec, Command, ControlReply, ControlRequest, GossipMsg, PROTOCOL_VERSION,
-    PlantMsg, PlantStatusMsg, Reject, RejectCounters, RewardMsg, RunSpec, TelemetryMsg, Timing,
-    TimingError, Window, decode_action, decode_control, decode_control_reply, decode_gossip,
-    decode_plant, decode_plant_status, decode_reward, decode_spec, decode_telemetry, encode,
-    encode_round,
+    ActionMsg, BadSpec, Command, ControlReply, ControlRequest, Deadlines, GossipMsg,
+    PROTOCOL_VERSION, PlantMsg, PlantStatusMsg, Reject, RejectCounters, RewardMsg, RunSpec,
+    TelemetryMsg, Timing, TimingError, Window, decode_action, decode_control, decode_control_reply,
+    decode_gossip, decode_plant, decode_plant_status, decode_reward, decode_spec, decode_telemetry,
+    encode, encode_round,
 };
 pub use zenoh;

@@ -4,6 +4,21 @@
 //! Precedence: zenoh defaults < `--config FILE` < the settings below < explicit
 //! `listen` / `connect` endpoints. Every process is a **peer** (peers never relay in
 //! zenoh 1.10, so "who I heard from" is "who I have a direct session with").
+//!
+//! **The lossy lane** ([`NetOptions::lossy_lane`], on by default): every session to a
+//! peer also gets a best-effort link, and the per-round publishers (declared best-effort
+//! by the daemons) ride it, while declarations, liveliness, queries and the plant's
+//! `Prompt` stay on the reliable link (zenoh picks a link by each message's reliability).
+//! A lost per-round message is then a missing message, which the round's deadlines
+//! already cover, instead of a TCP retransmission that holds every later message of the
+//! link back. [`lane_endpoints`] derives the companions, so users configure nothing:
+//!
+//! | endpoint | with the lane |
+//! |---|---|
+//! | `tcp/H:P` (P ≠ 0) | also `udp/H:P`: same port number (UDP and TCP ports are separate), same `#config` (`bind=…` included), no `?metadata`; `transport/unicast/max_links` 2 |
+//! | `quic/…` | `quic/…?mixed_rel=auto`: the QUIC connection also carries unreliable datagrams (zenoh's "mixed reliability" companion), same TLS session, certificates, password and ACL; no extra port |
+//! | `tcp/H:0` | unchanged: the OS picks the TCP port, so no peer could derive the UDP one |
+//! | anything else | unchanged |
 
 use std::path::PathBuf;
 
@@ -22,6 +37,9 @@ pub struct NetOptions {
     pub config_file: Option<PathBuf>,
     /// Link lease, the failure-detection time.
     pub lease_ms: u64,
+    /// A best-effort companion link beside every reliable one ([`lane_endpoints`]);
+    /// off: every message rides the reliable link, as before the lane existed.
+    pub lossy_lane: bool,
 }
 
 impl Default for NetOptions {
@@ -32,7 +50,84 @@ impl Default for NetOptions {
             scouting: false,
             config_file: None,
             lease_ms: 1000,
+            lossy_lane: true,
         }
+    }
+}
+
+/// The endpoints a process listens on or dials for `list`: with `lossy_lane`, each
+/// endpoint with its best-effort companion (see the module doc), duplicates removed;
+/// without, `list` itself. The port preflight checks what this returns.
+pub fn lane_endpoints(list: &[String], lossy_lane: bool) -> Vec<String> {
+    let mut out: Vec<String> = Vec::with_capacity(2 * list.len());
+    let mut push = |e: String| {
+        if !out.contains(&e) {
+            out.push(e);
+        }
+    };
+    for e in list {
+        if !lossy_lane {
+            push(e.clone());
+            continue;
+        }
+        match companion(e) {
+            Companion::Udp(udp) => {
+                push(e.clone());
+                push(udp);
+            }
+            Companion::Replace(mixed) => push(mixed),
+            Companion::None => push(e.clone()),
+        }
+    }
+    out
+}
+
+/// What the lane does with one endpoint.
+enum Companion {
+    /// Keep the endpoint and add this best-effort one.
+    Udp(String),
+    /// Use this one instead (the same link, carrying both reliabilities).
+    Replace(String),
+    /// Leave it alone.
+    None,
+}
+
+fn companion(endpoint: &str) -> Companion {
+    let (locator, config) = match endpoint.split_once('#') {
+        Some((l, c)) => (l, Some(c)),
+        None => (endpoint, None),
+    };
+    let (address, metadata) = match locator.split_once('?') {
+        Some((a, m)) => (a, Some(m)),
+        None => (locator, None),
+    };
+    let Some((proto, addr)) = address.split_once('/') else {
+        return Companion::None;
+    };
+    match proto {
+        "tcp" => {
+            let port = addr
+                .rsplit_once(':')
+                .and_then(|(_, p)| p.parse::<u16>().ok());
+            if port.is_none_or(|p| p == 0) {
+                return Companion::None;
+            }
+            let config = config.map(|c| format!("#{c}")).unwrap_or_default();
+            Companion::Udp(format!("udp/{addr}{config}"))
+        }
+        "quic" => {
+            let has = metadata.is_some_and(|m| m.split(';').any(|kv| kv.starts_with("mixed_rel=")));
+            if has {
+                return Companion::None;
+            }
+            let metadata = match metadata {
+                Some(m) if !m.is_empty() => format!("?{m};mixed_rel=auto"),
+                _ => "?mixed_rel=auto".to_owned(),
+            };
+            let config = config.map(|c| format!("#{c}")).unwrap_or_default();
+            Companion::Replace(format!("{address}{metadata}{config}"))
+        }
+        _ => Companion::None,
     }
 }
 
@@ -124,11 +219,18 @@ pub fn zenoh_config(opts: &NetOptions) -> Result<zenoh::Config, NetError> {
             "{router: [], peer: []}",
         )?;
     }
-    if !opts.listen.is_empty() {
-        set(&mut c, "listen/endpoints", &endpoints(&opts.listen))?;
+    let listen = lane_endpoints(&opts.listen, opts.lossy_lane);
+    let connect = lane_endpoints(&opts.connect, opts.lossy_lane);
+    if listen.iter().chain(&connect).any(|e| e.starts_with("udp/")) {
+        // A TCP and a UDP link to the same peer. zenoh accepts one link per peer by
+        // default and refuses the second as "max num of links reached".
+        set(&mut c, "transport/unicast/max_links", "2")?;
     }
-    if !opts.connect.is_empty() {
-        set(&mut c, "connect/endpoints", &endpoints(&opts.connect))?;
+    if !listen.is_empty() {
+        set(&mut c, "listen/endpoints", &endpoints(&listen))?;
+    }
+    if !connect.is_empty() {
+        set(&mut c, "connect/endpoints", &endpoints(&connect))?;
     }
     Ok(c)
 }
@@ -151,6 +253,88 @@ mod tests {
             ..NetOptions::default()
         };
         assert!(zenoh_config(&bad).is_err());
+    }
+
+    fn lane(list: &[&str]) -> Vec<String> {
+        let list: Vec<String> = list.iter().map(|e| e.to_string()).collect();
+        lane_endpoints(&list, true)
+    }
+
+    #[test]
+    fn the_lane_adds_a_udp_companion_on_the_same_port_and_mixes_quic() {
+        assert_eq!(
+            lane(&["tcp/127.0.0.1:7447"]),
+            ["tcp/127.0.0.1:7447", "udp/127.0.0.1:7447"]
+        );
+        // The source address of a dialer stays; metadata (priorities, reliability) goes.
+        assert_eq!(
+            lane(&["tcp/127.0.0.1:7447?prio=1-7#bind=127.0.0.12:0"]),
+            [
+                "tcp/127.0.0.1:7447?prio=1-7#bind=127.0.0.12:0",
+                "udp/127.0.0.1:7447#bind=127.0.0.12:0"
+            ]
+        );
+        assert_eq!(
+            lane(&["tcp/plant:7447", "tcp/[::1]:7448"]),
+            [
+                "tcp/plant:7447",
+                "udp/plant:7447",
+                "tcp/[::1]:7448",
+                "udp/[::1]:7448"
+            ]
+        );
+        // No derivable port, other protocols, an explicit companion listed twice.
+        assert_eq!(lane(&["tcp/127.0.0.1:0"]), ["tcp/127.0.0.1:0"]);
+        assert_eq!(lane(&["ws/127.0.0.1:80"]), ["ws/127.0.0.1:80"]);
+        assert_eq!(
+            lane(&["tcp/127.0.0.1:1", "udp/127.0.0.1:1"]),
+            ["tcp/127.0.0.1:1", "udp/127.0.0.1:1"]
+        );
+        assert_eq!(
+            lane(&[
+                "quic/127.0.0.1:7447",
+                "quic/h:1?multistream=0#bind=1.2.3.4:0"
+            ]),
+            [
+                "quic/127.0.0.1:7447?mixed_rel=auto",
+                "quic/h:1?multistream=0;mixed_rel=auto#bind=1.2.3.4:0"
+            ]
+        );
+        assert_eq!(
+            lane(&["quic/127.0.0.1:7447?mixed_rel=0"]),
+            ["quic/127.0.0.1:7447?mixed_rel=0"]
+        );
+        let off = vec!["tcp/127.0.0.1:7447".to_owned()];
+        assert_eq!(lane_endpoints(&off, false), off);
+    }
+
+    #[test]
+    fn the_lane_sets_two_links_per_peer_only_when_there_is_a_udp_one() {
+        let max_links = |opts: &NetOptions| {
+            let c = zenoh_config(opts).unwrap();
+            c.get_json("transport/unicast/max_links").unwrap()
+        };
+        let on = NetOptions {
+            listen: vec!["tcp/127.0.0.1:7447".into()],
+            ..NetOptions::default()
+        };
+        assert_eq!(max_links(&on), "2");
+        let c = zenoh_config(&on).unwrap();
+        let listen = c.get_json("listen/endpoints").unwrap();
+        assert!(listen.contains("udp/127.0.0.1:7447"), "{listen}");
+        let off = NetOptions {
+            lossy_lane: false,
+            ..on.clone()
+        };
+        assert_eq!(max_links(&off), "1");
+        let quic = NetOptions {
+            connect: vec!["quic/127.0.0.1:7447".into()],
+            ..NetOptions::default()
+        };
+        assert_eq!(max_links(&quic), "1");
+        let c = zenoh_config(&quic).unwrap();
+        let connect = c.get_json("connect/endpoints").unwrap();
+        assert!(connect.contains("mixed_rel=auto"), "{connect}");
     }
 }
 

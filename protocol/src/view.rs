@@ -46,6 +46,10 @@ pub struct AgentView {
     pub peers_alive: Vec<usize>,
     /// Gossip messages mixed, per sender.
     pub mixed_from: BTreeMap<usize, u64>,
+    /// Per intended neighbour, how its gossip fared (delivered / late / missing) and how
+    /// long this agent waits for it now.
+    #[serde(default)]
+    pub edges: BTreeMap<usize, EdgeCounters>,
     /// Counters.
     pub counters: Counters,
     /// Round of the last checkpoint written.
@@ -55,6 +59,28 @@ pub struct AgentView {
     pub restored: Option<(u64, u64)>,
     /// The newest checkpoint was unusable (torn) and the previous generation was loaded.
     pub restored_from_previous: bool,
+}
+
+/// How one peer's per-round messages fared at their receiver: an agent's record of a
+/// neighbour's gossip, or the plant's of an agent's actions.
+///
+/// A round closes with or without the message: `delivered` counts rounds it came in time
+/// (and was used), `missing` rounds that closed without it. A message that comes after its
+/// round closed is counted in `late` as well (it was missing when the round closed) and is
+/// never used.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct EdgeCounters {
+    /// Rounds whose message came in time.
+    pub delivered: u64,
+    /// Messages that came after their round closed.
+    pub late: u64,
+    /// Rounds that closed without the message.
+    pub missing: u64,
+    /// The wait armed for this peer now, milliseconds (the configured deadline, or less
+    /// when deadlines adapt).
+    pub wait_ms: f64,
+    /// The 99th percentile of the peer's recent arrival delays, milliseconds.
+    pub delay_p99_ms: f64,
 }
 
 /// Event counters of one agent.
@@ -86,6 +112,10 @@ pub struct Counters {
     pub gossip_ms_sum: f64,
     /// Learning rounds timed.
     pub timed_rounds: u64,
+    /// Rounds the agent did not learn from because its own action was missing from the
+    /// plant's step (lost or late): the chain restarts at the step's next state.
+    #[serde(default)]
+    pub skipped_rounds: u64,
 }
 
 /// Most rejection reasons a state may list (an agent of a newer build may count a few
@@ -94,9 +124,10 @@ pub const REJECT_REASONS_MAX: usize = 32;
 
 /// Bytes a state of a run with `n` agents and critic dimension `k` may take: a float of
 /// JSON takes at most 25 bytes; per agent, a weight pair, an entry of each id list and
-/// a per-sender count take under 96 bytes together; 4 KiB for the rest.
+/// a per-sender count take under 96 bytes together, an edge record under 192; 4 KiB for
+/// the rest.
 fn state_bytes_max(n: usize, k: usize) -> usize {
-    4096 + 32 * (k + POLICY_FEATURES) + 96 * n
+    4096 + 32 * (k + POLICY_FEATURES) + 288 * n
 }
 
 /// Decodes the reply of agent `key_agent`'s `state/<i>` queryable in a run with `n`
@@ -116,6 +147,7 @@ pub fn decode_state(
     let ids = |list: &[usize]| list.len() <= n && list.iter().all(|&j| j < n);
     let weight_ids: Vec<usize> = v.weights.iter().map(|(j, _)| *j).collect();
     let mixed_ids: Vec<usize> = v.mixed_from.keys().copied().collect();
+    let edge_ids: Vec<usize> = v.edges.keys().copied().collect();
     let shaped = v.w.len() == k
         && v.theta.len() == POLICY_FEATURES
         && v.degree < n
@@ -124,6 +156,7 @@ pub fn decode_state(
         && ids(&v.peers_alive)
         && ids(&weight_ids)
         && ids(&mixed_ids)
+        && ids(&edge_ids)
         && v.counters.rejected.len() <= REJECT_REASONS_MAX;
     if !shaped {
         return Err(Reject::Dimension);
@@ -140,7 +173,8 @@ pub fn decode_state(
                 &v.counters.round_ms_sum,
                 &v.counters.gossip_ms_sum,
             ])
-            .copied(),
+            .copied()
+            .chain(v.edges.values().flat_map(|e| [e.wait_ms, e.delay_p99_ms])),
     )?;
     Ok(v)
 }
@@ -193,6 +227,12 @@ mod tests {
         assert_eq!(check(|v| v.weights.push((9, 0.0))), Err(Reject::Dimension));
         assert_eq!(
             check(|v| {
+                v.edges.insert(N, EdgeCounters::default());
+            }),
+            Err(Reject::Dimension)
+        );
+        assert_eq!(
+            check(|v| {
                 v.mixed_from.insert(N, 1);
             }),
             Err(Reject::Dimension)
@@ -243,6 +283,18 @@ mod tests {
             peers_alive: (0..n).collect(),
             weights: (0..n).map(|j| (j, worst)).collect(),
             mixed_from: (0..n).map(|j| (j, u64::MAX)).collect(),
+            edges: (0..n)
+                .map(|j| {
+                    let e = EdgeCounters {
+                        delivered: u64::MAX,
+                        late: u64::MAX,
+                        missing: u64::MAX,
+                        wait_ms: worst,
+                        delay_p99_ms: worst,
+                    };
+                    (j, e)
+                })
+                .collect(),
             counters: Counters {
                 rejected: Reject::ALL
                     .iter()

@@ -35,6 +35,42 @@ pub struct Timing {
     pub period_ms: u64,
     /// How long the plant waits for every agent to be alive before round 0.
     pub start_timeout_ms: u64,
+    /// Whether the deadlines above are waited out in full or adapt to each peer.
+    #[serde(default)]
+    pub deadlines: Deadlines,
+}
+
+/// How waits are set (a run spec's choice, `--deadlines`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Deadlines {
+    /// Follow each peer's record (`runtime::deadline`), capped by the configured deadline.
+    #[default]
+    Adaptive,
+    /// Always the configured deadline: every message that comes within it is used.
+    Fixed,
+}
+
+impl std::str::FromStr for Deadlines {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "adaptive" => Ok(Self::Adaptive),
+            "fixed" => Ok(Self::Fixed),
+            other => Err(format!(
+                "deadlines must be adaptive or fixed, not {other:?}"
+            )),
+        }
+    }
+}
+
+impl std::fmt::Display for Deadlines {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Adaptive => "adaptive",
+            Self::Fixed => "fixed",
+        })
+    }
 }
 
 /// Longest deadline, period or start timeout a run spec may ask for (one hour): a larger
@@ -94,6 +130,7 @@ impl Default for Timing {
             action_deadline_ms: 1000,
             period_ms: 0,
             start_timeout_ms: 30_000,
+            deadlines: Deadlines::Adaptive,
         }
     }
 }
@@ -300,6 +337,15 @@ pub struct PlantStatusMsg {
     pub alive: Vec<usize>,
     /// Whether the run is paused.
     pub paused: bool,
+    /// The plant clock's period, ms (0: barrier rounds).
+    #[serde(default)]
+    pub period_ms: u64,
+    /// Median tick-to-tick interval over the last ticks, ms (clock mode).
+    #[serde(default)]
+    pub tick_p50_ms: f64,
+    /// 99th percentile tick-to-tick interval over the last ticks, ms (clock mode).
+    #[serde(default)]
+    pub tick_p99_ms: f64,
 }
 
 /// A command for the plant's `control` queryable.
@@ -616,6 +662,8 @@ pub fn decode_plant_status(bytes: &[u8], n: usize) -> Result<PlantStatusMsg, Rej
         msg.reward_window,
         msg.reward_running,
         msg.rounds_per_second,
+        msg.tick_p50_ms,
+        msg.tick_p99_ms,
     ])?;
     Ok(msg)
 }

@@ -5,7 +5,7 @@ use std::time::Duration;
 
 use tokio::time::Instant;
 
-use tokio::sync::mpsc;
+use crate::events::{EventReceiver, Stamped};
 
 /// What reaches a core: an event of its own closed enum, or its armed deadline.
 #[derive(Debug, Clone, PartialEq)]
@@ -80,6 +80,10 @@ impl Clock {
     pub fn instant(&self, at: Duration) -> Instant {
         self.epoch + at
     }
+    /// The time since the start at instant `at` (zero before the start).
+    pub fn since(&self, at: Instant) -> Duration {
+        at.saturating_duration_since(self.epoch)
+    }
 }
 
 /// Why [`drive`] returned.
@@ -94,12 +98,15 @@ pub enum Ended {
 }
 
 /// Runs `core` until `shutdown` resolves, a command stops the loop, or the event channel
-/// closes. Events are handled one at a time in arrival order; once the core's armed
-/// deadline has come, the timer is handled before any further event.
+/// closes. Events are handled one at a time in arrival order, each at the time it was
+/// queued (its stamp, kept monotone). The core's armed deadline is handled once it has
+/// come and no queued event was stamped before it: events that arrived in time go first
+/// however late the loop gets to them, and events stamped after the deadline (however many)
+/// never hold it back.
 pub async fn drive<C, X>(
     core: &mut C,
     exec: &mut X,
-    events: &mut mpsc::Receiver<C::Event>,
+    events: &mut EventReceiver<C::Event>,
     clock: Clock,
     shutdown: impl Future<Output = ()>,
 ) -> Result<Ended, X::Error>
@@ -109,33 +116,58 @@ where
 {
     tokio::pin!(shutdown);
     let mut out = Vec::new();
+    // An event taken off the queue to compare with a due deadline, handled next.
+    let mut held: Option<Stamped<C::Event>> = None;
+    let mut last = Duration::ZERO;
     loop {
         let wake = core.wake_at();
-        let input = if wake.is_some_and(|t| t <= clock.now()) {
-            // A deadline that has come goes first: a stream of events (a flood of stale
-            // messages, a busy run) must never hold a deadline back.
-            tokio::select! {
-                biased;
-                () = &mut shutdown => return Ok(Ended::Shutdown),
-                () = std::future::ready(()) => Input::Timer,
+        let next = if let Some(w) = wake.filter(|&t| t <= clock.now()) {
+            if held.is_none() {
+                held = events.try_recv().ok();
             }
+            match held.take() {
+                Some(ev) if clock.since(ev.at) < w => Some(ev),
+                other => {
+                    held = other;
+                    None
+                }
+            }
+        } else if let Some(ev) = held.take() {
+            Some(ev)
         } else {
             tokio::select! {
                 biased;
                 () = &mut shutdown => return Ok(Ended::Shutdown),
                 ev = events.recv() => match ev {
-                    Some(ev) => Input::Event(ev),
+                    Some(ev) => Some(ev),
                     None => return Ok(Ended::Closed),
                 },
-                () = sleep_until(wake.map(|t| clock.instant(t))) => Input::Timer,
+                () = sleep_until(wake.map(|t| clock.instant(t))) => None,
             }
         };
-        core.handle(clock.now(), input, &mut out);
+        if futures_ready(&mut shutdown).await {
+            return Ok(Ended::Shutdown);
+        }
+        let (now, input) = match next {
+            Some(ev) => (clock.since(ev.at).max(last), Input::Event(ev.event)),
+            None => (clock.now().max(last), Input::Timer),
+        };
+        last = now;
+        core.handle(now, input, &mut out);
         for command in out.drain(..) {
             if exec.execute(command)? == Flow::Stop {
                 return Ok(Ended::Finished);
             }
         }
+    }
+}
+
+/// Whether `f` is ready now (polled once, without waiting).
+async fn futures_ready(f: &mut std::pin::Pin<&mut impl Future<Output = ()>>) -> bool {
+    tokio::select! {
+        biased;
+        () = f.as_mut() => true,
+        () = std::future::ready(()) => false,
     }
 }
 
@@ -195,9 +227,9 @@ mod tests {
 
     #[tokio::test(start_paused = true)]
     async fn events_then_the_armed_deadline_then_stop() {
-        let (tx, mut rx) = mpsc::channel(4);
-        tx.send(1).await.unwrap();
-        tx.send(2).await.unwrap();
+        let (tx, mut rx) = crate::events::channel(4);
+        tx.send(1);
+        tx.send(2);
         let mut core = Counter::default();
         let mut log = Log(Vec::new());
         let ended = drive(
@@ -245,26 +277,32 @@ mod tests {
     }
 
     #[tokio::test(start_paused = true)]
-    async fn a_due_deadline_goes_before_queued_events() {
-        let (tx, mut rx) = mpsc::channel(8);
-        for i in 0..5 {
-            tx.send(i).await.unwrap();
-        }
+    async fn events_stamped_before_a_due_deadline_go_first_and_later_ones_after_it() {
+        let (tx, mut rx) = crate::events::channel(8);
         let clock = Clock::new();
+        for i in 0..5 {
+            tx.send(i);
+        }
+        // The first event arms 1 ms; by the time the loop runs, 2 ms have passed, and one
+        // more event came after the deadline.
+        tokio::time::advance(Duration::from_millis(2)).await;
+        tx.send(5);
         let mut core = Order::default();
         let mut log = Log(Vec::new());
-        // The first event arms 1 ms; by the time it is handled, 2 ms have passed.
-        tokio::time::advance(Duration::from_millis(2)).await;
         let ended = drive(&mut core, &mut log, &mut rx, clock, std::future::pending())
             .await
             .unwrap();
         assert_eq!(ended, Ended::Finished);
-        assert_eq!(core.inputs, [Some(0), None], "the timer beat events 1 to 4");
+        assert_eq!(
+            core.inputs,
+            [Some(0), Some(1), Some(2), Some(3), Some(4), None],
+            "events 1 to 4 arrived before the deadline, event 5 after it"
+        );
     }
 
     #[tokio::test(start_paused = true)]
     async fn shutdown_wins_and_a_closed_channel_ends_the_loop() {
-        let (tx, mut rx) = mpsc::channel::<u32>(4);
+        let (tx, mut rx) = crate::events::channel::<u32>(4);
         let mut core = Counter::default();
         let mut log = Log(Vec::new());
         let ended = drive(&mut core, &mut log, &mut rx, Clock::new(), async {})

@@ -20,7 +20,7 @@ pub enum RuntimeError {
     /// user reads one line instead of zenoh's per-endpoint errors).
     #[error("{endpoint} is already in use (is another netmarl process running?)")]
     PortInUse {
-        /// The endpoint as configured.
+        /// The endpoint as configured (or its lossy-lane companion, named as such).
         endpoint: String,
     },
     /// The network configuration is invalid.

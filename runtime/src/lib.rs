@@ -12,6 +12,7 @@
 //! - [`session`]: open a zenoh session, or share the embedded run's, and close it in order;
 //! - [`http`]: the status server (`/healthz`, `/state`, `/metrics`) with graceful shutdown;
 //! - [`metrics`]: helpers over prometheus-client and the OpenMetrics content type;
+//! - [`deadline`]: waits that follow each peer's record (pure, fed by the cores);
 //! - [`data_dir`]: the rule by which a role claims its files in a data directory;
 //! - [`RuntimeError`]: the layer's error, keeping zenoh's error as its source.
 //!
@@ -22,6 +23,7 @@
 #![warn(clippy::too_many_lines)]
 
 pub mod data_dir;
+pub mod deadline;
 mod drive;
 mod error;
 pub mod events;

@@ -29,7 +29,8 @@ pub struct SessionHandle {
 
 impl SessionHandle {
     /// Shares `shared` (an embedded run's session, closed by the run) or opens one from
-    /// `net`, first checking that every listen endpoint is free.
+    /// `net`, first checking that every listen endpoint is free (with the lossy lane, the
+    /// UDP companion of a `tcp/` endpoint too: [`protocol::net::lane_endpoints`]).
     pub async fn open(
         net: &NetOptions,
         shared: Option<&zenoh::Session>,
@@ -40,8 +41,23 @@ impl SessionHandle {
                 owned: false,
             });
         }
-        for endpoint in &net.listen {
-            check_free(endpoint)?;
+        for configured in &net.listen {
+            let lane =
+                protocol::net::lane_endpoints(std::slice::from_ref(configured), net.lossy_lane);
+            for endpoint in lane {
+                if check_free(&endpoint).is_err() {
+                    let endpoint = if endpoint.starts_with("udp/")
+                        && !configured.starts_with("udp/")
+                    {
+                        format!(
+                            "{endpoint} (the lossy lane beside {configured}; --lossy-lane off goes without it)"
+                        )
+                    } else {
+                        configured.clone()
+                    };
+                    return Err(RuntimeError::PortInUse { endpoint });
+                }
+            }
         }
         let session = zenoh::open(protocol::zenoh_config(net)?)
             .await
@@ -75,9 +91,9 @@ impl SessionHandle {
     }
 }
 
-/// Fails with [`RuntimeError::PortInUse`] when `endpoint` (`tcp/host:port` or
-/// `quic/host:port`, zenoh options after `?` or `#` ignored) names a port another process
-/// holds. Port 0, other protocols and names that do not resolve are left to zenoh.
+/// Fails with [`RuntimeError::PortInUse`] when `endpoint` (`tcp/host:port`,
+/// `udp/host:port` or `quic/host:port`, zenoh options after `?` or `#` ignored) names a
+/// port another process holds. Port 0, other protocols and names that do not resolve are left to zenoh.
 pub fn check_free(endpoint: &str) -> Result<(), RuntimeError> {
     let Some((proto, rest)) = endpoint.split_once('/') else {
         return Ok(());
@@ -132,5 +148,27 @@ mod tests {
         let port = held.local_addr().unwrap().port();
         assert!(check_free(&format!("quic/127.0.0.1:{port}")).is_err());
         assert!(check_free(&format!("tcp/127.0.0.1:{port}")).is_ok());
+    }
+
+    #[test]
+    fn the_lossy_lanes_udp_port_is_checked_before_a_session_opens() {
+        let held = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        let port = held.local_addr().unwrap().port();
+        let endpoint = format!("tcp/127.0.0.1:{port}");
+        let net = NetOptions {
+            listen: vec![endpoint],
+            ..NetOptions::default()
+        };
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        let err = rt.block_on(SessionHandle::open(&net, None)).unwrap_err();
+        assert!(
+            err.to_string().starts_with(&format!(
+                "udp/127.0.0.1:{port} (the lossy lane beside tcp/127.0.0.1:{port}; --lossy-lane off"
+            )),
+            "{err}"
+        );
     }
 }

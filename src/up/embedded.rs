@@ -94,6 +94,7 @@ async fn open_shared(run: &EmbeddedRun) -> Result<Option<SessionHandle>> {
         Sessions::Shared => {
             let net = protocol::NetOptions {
                 listen: vec![run.layout.plant_listen.clone()],
+                lossy_lane: run.layout.lossy_lane,
                 ..protocol::NetOptions::default()
             };
             SessionHandle::open(&net, None)

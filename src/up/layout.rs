@@ -23,6 +23,8 @@ pub struct Layout {
     pub agent_http: Vec<SocketAddr>,
     /// The run's key directory (`netmarl keys`) when secure: every role gets its config.
     pub keys: Option<PathBuf>,
+    /// Every role's [`NetOptions::lossy_lane`] (on unless [`Self::lossy_lane`] turns it off).
+    pub lossy_lane: bool,
 }
 
 impl Layout {
@@ -49,6 +51,7 @@ impl Layout {
             plant_http: addr(http as usize),
             agent_http: (0..n).map(|i| addr(http as usize + 1 + i)).collect(),
             keys: None,
+            lossy_lane: true,
         })
     }
 
@@ -63,7 +66,14 @@ impl Layout {
             plant_http: any,
             agent_http: vec![any; n],
             keys: None,
+            lossy_lane: true,
         }
+    }
+
+    /// Every role with the lossy lane on or off (`--lossy-lane`).
+    pub fn lossy_lane(mut self, on: bool) -> Self {
+        self.lossy_lane = on;
+        self
     }
 
     /// The number of agents.
@@ -78,6 +88,7 @@ impl Layout {
                 .chain(self.agent_listen.iter().cloned())
                 .collect(),
             config_file: self.config(Role::Dashboard),
+            lossy_lane: self.lossy_lane,
             ..NetOptions::default()
         }
     }
@@ -87,6 +98,7 @@ impl Layout {
         NetOptions {
             listen: vec![self.plant_listen.clone()],
             config_file: self.config(Role::Plant),
+            lossy_lane: self.lossy_lane,
             ..NetOptions::default()
         }
     }
@@ -97,6 +109,7 @@ impl Layout {
             listen: vec![self.agent_listen[i].clone()],
             connect: self.agent_connect[i].clone(),
             config_file: self.config(Role::Agent(i)),
+            lossy_lane: self.lossy_lane,
             ..NetOptions::default()
         }
     }

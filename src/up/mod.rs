@@ -13,7 +13,7 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use protocol::RunSpec;
 
-use crate::args::SpecArgs;
+use crate::args::{Lane, SpecArgs};
 use crate::roles::dashboard::{DEFAULT_DASHBOARD, read_token, token_from_env, write_token};
 use crate::roles::{runtime, shutdown_signal};
 
@@ -66,6 +66,10 @@ pub struct UpArgs {
     /// the default-deny ACL, and use quic/ endpoints. Needs `--sessions per-role`.
     #[arg(long)]
     secure: bool,
+    /// Per-round messages of every role on a best-effort companion link (UDP beside TCP
+    /// on the same port number, QUIC datagrams when secure); `off`: reliable links only.
+    #[arg(long, value_enum, default_value_t = Lane::On, env = "NETMARL_LOSSY_LANE")]
+    lossy_lane: Lane,
 }
 
 /// How the roles of an embedded run reach zenoh.
@@ -117,7 +121,8 @@ fn prepare(args: &UpArgs, spec: &RunSpec) -> Result<Layout> {
             "--secure needs --sessions per-role: one shared session has no peers to authenticate"
         );
     }
-    let mut l = Layout::loopback(n, args.base_port, args.http_port)?;
+    let mut l =
+        Layout::loopback(n, args.base_port, args.http_port)?.lossy_lane(args.lossy_lane.on());
     let keys = std::path::absolute(args.data_dir.join("keys"))
         .context("cannot resolve the data directory")?;
     if args.secure {

@@ -25,7 +25,7 @@ pub struct PortUse {
 /// How a port is bound.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum Port {
-    /// A zenoh listen endpoint (`tcp/…` or `quic/…`).
+    /// A zenoh listen endpoint (`tcp/…`, `quic/…`, or `udp/…`: a lossy lane's).
     Zenoh(String),
     /// An HTTP server.
     Http(SocketAddr),
@@ -61,25 +61,41 @@ pub struct Plan {
     pub dashboard: Option<SocketAddr>,
 }
 
-/// Every port a run of `layout` binds under `plan`, in the order the line reports them.
+/// Every port a run of `layout` binds under `plan`, in the order the line reports them:
+/// with the lossy lane, each `tcp/` endpoint's UDP companion after it.
 pub fn ports(layout: &Layout, plan: Plan) -> Vec<PortUse> {
-    let zenoh = |whose: String, e: &str| PortUse {
-        whose,
-        port: Port::Zenoh(e.to_owned()),
-        flag: "--base-port",
+    let zenoh = |whose: String, e: &str| {
+        let lane = protocol::net::lane_endpoints(&[e.to_owned()], layout.lossy_lane);
+        lane.into_iter()
+            .map(|endpoint| {
+                let whose = if endpoint.starts_with("udp/") && !e.starts_with("udp/") {
+                    format!("{whose}'s lossy lane")
+                } else {
+                    whose.clone()
+                };
+                // A quic/ endpoint's lane is the same socket: show it as configured.
+                let shown = if endpoint.starts_with("udp/") {
+                    endpoint
+                } else {
+                    e.to_owned()
+                };
+                PortUse {
+                    whose,
+                    port: Port::Zenoh(shown),
+                    flag: "--base-port",
+                }
+            })
+            .collect::<Vec<_>>()
     };
     let http = |whose: String, a: SocketAddr| PortUse {
         whose,
         port: Port::Http(a),
         flag: "--http-port",
     };
-    let mut out = vec![zenoh(
-        "the plant's zenoh endpoint".into(),
-        &layout.plant_listen,
-    )];
+    let mut out = zenoh("the plant's zenoh endpoint".into(), &layout.plant_listen);
     if !plan.shared_session {
         for (i, e) in layout.agent_listen.iter().enumerate() {
-            out.push(zenoh(format!("agent {i}'s zenoh endpoint"), e));
+            out.extend(zenoh(format!("agent {i}'s zenoh endpoint"), e));
         }
     }
     if plan.http {
@@ -198,7 +214,7 @@ mod tests {
 
     #[test]
     fn every_port_of_the_run_is_listed_with_its_flag() {
-        let l = Layout::loopback(3, 30000, 31000).unwrap();
+        let l = Layout::loopback(3, 30000, 31000).unwrap().lossy_lane(false);
         let dash = SocketAddr::from(([127, 0, 0, 1], 32000));
         let all = ports(&l, plan(false, Some(dash)));
         assert_eq!(all.len(), 4 + 4 + 1);
@@ -209,6 +225,41 @@ mod tests {
         let shared = ports(&l, plan(true, None));
         assert_eq!(shared.iter().filter(|u| u.flag == "--base-port").count(), 1);
         assert!(shared.iter().all(|u| u.flag != "--dashboard"));
+    }
+
+    #[test]
+    fn the_lossy_lane_adds_each_zenoh_ports_udp_twin() {
+        let l = Layout::loopback(3, 30000, 31000).unwrap();
+        let zenoh = ports(&l, plan(false, None));
+        let zenoh: Vec<_> = zenoh.iter().filter(|u| u.flag == "--base-port").collect();
+        assert_eq!(zenoh.len(), 8);
+        assert_eq!(zenoh[1].port, Port::Zenoh("udp/127.0.0.1:30000".into()));
+        assert_eq!(zenoh[1].whose, "the plant's zenoh endpoint's lossy lane");
+        assert_eq!(zenoh[7].port, Port::Zenoh("udp/127.0.0.1:30003".into()));
+        // QUIC carries its lane in the same socket; the shared session's port 0 has none.
+        let secure = Layout::loopback(3, 30000, 31000)
+            .unwrap()
+            .secure(std::path::PathBuf::from("/k"));
+        let q = ports(&secure, plan(false, None));
+        assert_eq!(q.iter().filter(|u| u.flag == "--base-port").count(), 4);
+        assert_eq!(q[0].port, Port::Zenoh("quic/127.0.0.1:30000".into()));
+        assert_eq!(ports(&Layout::shared(3), plan(true, None)).len(), 1 + 4);
+    }
+
+    #[test]
+    fn a_taken_udp_twin_is_refused_by_name() {
+        let held = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        let port = held.local_addr().unwrap().port();
+        let l = Layout::loopback(1, port, 1).unwrap();
+        let mut uses = ports(&l, plan(false, None));
+        uses.truncate(2);
+        let err = check_ports(&uses).unwrap_err().to_string();
+        assert!(
+            err.starts_with(&format!(
+                "udp/127.0.0.1:{port} (the plant's zenoh endpoint's lossy lane) is already in use"
+            )),
+            "{err}"
+        );
     }
 
     #[test]

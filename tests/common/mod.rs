@@ -13,9 +13,10 @@ use serde_json::Value;
 /// The binary under test.
 pub const EXE: &str = env!("CARGO_BIN_EXE_netmarl");
 
-/// A free block of `count` TCP ports on every address in `ips` (checked by binding),
-/// below Linux's ephemeral range (32768-60999): there, an outgoing connection of the run
-/// itself could take a port between this check and the role's bind.
+/// A free block of `count` ports on every address in `ips`, TCP and UDP (checked by
+/// binding: QUIC and the lossy lane's `udp/` twin of a `tcp/` endpoint bind UDP), below
+/// Linux's ephemeral range (32768-60999): there, an outgoing connection of the run itself
+/// could take a port between this check and the role's bind.
 pub fn free_ports(ips: &[[u8; 4]], count: u16) -> u16 {
     static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
     let offset = (std::process::id() * 211) % 12_000;
@@ -24,8 +25,10 @@ pub fn free_ports(ips: &[[u8; 4]], count: u16) -> u16 {
         assert!(k < 500, "no free port block");
         let base = (20_000 + (offset + k * 97) % 12_000) as u16;
         let all_free = (0..count).all(|p| {
-            ips.iter()
-                .all(|ip| std::net::TcpListener::bind(SocketAddr::from((*ip, base + p))).is_ok())
+            ips.iter().all(|ip| {
+                let addr = SocketAddr::from((*ip, base + p));
+                std::net::TcpListener::bind(addr).is_ok() && std::net::UdpSocket::bind(addr).is_ok()
+            })
         });
         if all_free {
             return base;

@@ -25,6 +25,8 @@ fn spec(n: usize) -> RunSpec {
             action_deadline_ms: DEADLINE_MS,
             period_ms: 0,
             start_timeout_ms: START_TIMEOUT_MS,
+            // The protocol's branches with fixed waits; adaptive ones have their own tests.
+            deadlines: protocol::Deadlines::Fixed,
         },
         checkpoint_every: 10,
     }
@@ -304,7 +306,7 @@ fn a_round_closes_as_soon_as_every_live_agent_answered() {
 }
 
 #[test]
-fn a_missing_action_reads_zero_at_the_deadline_and_is_counted_per_agent() {
+fn a_missing_action_never_heard_reads_zero_at_the_deadline_and_is_counted_per_agent() {
     let mut sim = Sim::started(&spec(N));
     for k in 0..2 {
         sim.answer(&[0, 1]);
@@ -402,7 +404,8 @@ fn stale_and_future_actions_are_counted_and_never_applied() {
     let (round, _, actions, _, _, missing) = &st[0];
     assert_eq!(*round, 1);
     assert_eq!(missing, &[1, 2]);
-    assert_eq!(&actions[1..], &[0.0, 0.0]);
+    // Held at their round-0 values: the future 9.0 was never applied.
+    assert_eq!(&actions[1..], &[action(0, 1).a, action(0, 2).a]);
 }
 
 #[test]
@@ -573,37 +576,118 @@ fn a_restart_prompts_at_the_checkpointed_round_and_state_and_keeps_the_running_r
 }
 
 #[test]
-fn period_pacing_starts_the_next_round_no_sooner_than_a_period_after_the_last() {
+fn a_clock_plant_ticks_every_period_whatever_arrives() {
     let mut spec = spec(N);
-    spec.timing.period_ms = 50;
+    spec.timing.period_ms = 20;
     let mut sim = Sim::started(&spec);
-    sim.now = ms(10);
-    sim.full_round();
-    assert_eq!(sim.core.phase(), Phase::Pacing { until: ms(50) });
-    sim.now = ms(20);
-    assert!(steps(&sim.answer(&[0, 1, 2])).is_empty(), "pacing");
-    let out = sim.fire();
-    assert_eq!(sim.now, ms(50));
-    assert_eq!(
-        steps(&out)[0].0,
-        1,
-        "round 1 started at 50 ms on kept actions"
+    // Every action in early: the round still closes at its tick, not before.
+    sim.now = ms(3);
+    assert!(
+        steps(&sim.answer(&[0, 1, 2])).is_empty(),
+        "waits for the tick"
     );
-    assert_eq!(sim.core.phase(), Phase::Pacing { until: ms(100) });
-    sim.fire();
-    let Phase::Collecting(c) = sim.core.phase() else {
-        panic!("collecting round 2: {:?}", sim.core.phase());
-    };
-    assert_eq!((c.round, c.started), (2, ms(100)));
-    // A round longer than the period (it waits for its deadline): the next starts at once.
-    sim.answer(&[0]);
+    assert_eq!(sim.core.wake_at(), Some(ms(20)));
     let out = sim.fire();
-    assert_eq!(sim.now, ms(200));
-    assert_eq!(steps(&out)[0].0, 2);
-    let Phase::Collecting(c) = sim.core.phase() else {
-        panic!("collecting round 3: {:?}", sim.core.phase());
-    };
-    assert_eq!((c.round, c.started), (3, ms(200)));
+    assert_eq!(steps(&out)[0].0, 0);
+    // No action at all: the tick comes anyway, every action missing.
+    assert_eq!(sim.core.wake_at(), Some(ms(40)));
+    let out = sim.fire();
+    let st = steps(&out);
+    assert_eq!((st[0].0, st[0].5.clone()), (1, vec![0, 1, 2]));
+    // A tick handled 5 ms late: the next stays on the grid.
+    sim.timer_at(ms(65));
+    assert_eq!(sim.core.wake_at(), Some(ms(80)));
+    // One handled 2.5 periods late: the grid points it missed are skipped and counted.
+    sim.timer_at(ms(130));
+    assert_eq!(sim.core.wake_at(), Some(ms(140)));
+    let v = sim.core.view();
+    assert_eq!((v.rounds_run, v.overruns, v.period_ms), (4, 2, 20));
+    // Intervals 20, 25, 65 ms.
+    assert!((v.tick_p50_ms - 25.0).abs() < 1e-9, "{}", v.tick_p50_ms);
+    assert!((v.tick_p99_ms - 65.0).abs() < 1e-9, "{}", v.tick_p99_ms);
+    assert_eq!(v.rounds_over_deadline, 0, "a barrier-mode figure");
+}
+
+#[test]
+fn a_paused_clock_plant_starts_its_clock_again_at_the_resume() {
+    let mut spec = spec(N);
+    spec.timing.period_ms = 20;
+    let mut sim = Sim::started(&spec);
+    sim.fire();
+    sim.control(1, protocol::Command::Pause);
+    sim.fire(); // the tick at 40 ms closes round 1 and holds
+    assert!(matches!(sim.core.phase(), Phase::Paused { .. }));
+    sim.now = ms(5000);
+    sim.control(2, protocol::Command::Resume);
+    assert_eq!(sim.core.wake_at(), Some(ms(5020)));
+    sim.fire();
+    let v = sim.core.view();
+    assert!(
+        (v.tick_p99_ms - 20.0).abs() < 1e-9,
+        "the pause is no interval"
+    );
+}
+
+#[test]
+fn a_missing_action_of_a_live_agent_is_held_and_of_a_gone_one_reads_zero() {
+    let mut sim = Sim::started(&spec(N));
+    sim.full_round();
+    let held = action(0, 2);
+    // Round 1: agent 2's action is lost.
+    sim.answer(&[0, 1]);
+    let out = sim.fire();
+    let (round, _, actions, means, _, missing) = steps(&out)[0].clone();
+    assert_eq!((round, missing), (1, vec![2]));
+    assert_eq!((actions[2], means[2]), (held.a, held.eta), "held");
+    // Its late round-1 action: counted as late, not applied.
+    let out = sim.ev(Event::Action(action(1, 2)));
+    assert!(steps(&out).is_empty());
+    let e = sim.core.view().actions[&2];
+    assert_eq!((e.delivered, e.late, e.missing), (1, 1, 1));
+    assert_eq!(sim.core.snapshot().rejects.stale, 1);
+    // Round 2: agent 2 is gone: 0.
+    sim.ev(Event::Alive {
+        agent: 2,
+        up: false,
+    });
+    let out = sim.answer(&[0, 1]);
+    let (_, _, actions, means, _, missing) = steps(&out)[0].clone();
+    assert_eq!(missing, [2]);
+    assert_eq!((actions[2], means[2]), (0.0, 0.0));
+}
+
+#[test]
+fn adaptive_waits_close_a_round_at_each_agents_own_wait() {
+    use runtime::deadline::{MARGIN, PLANT_FLOOR_CLEAN};
+    let mut spec = spec(N);
+    spec.timing.action_deadline_ms = 1000;
+    spec.timing.deadlines = protocol::Deadlines::Adaptive;
+    let mut sim = Sim::started(&spec);
+    // Every agent answers 2 ms into each round.
+    for _ in 0..5 {
+        sim.now += ms(2);
+        sim.full_round();
+    }
+    // Agent 2's action is lost: clean, it gets the plant's clean floor.
+    let started = sim.now;
+    sim.now += ms(2);
+    sim.answer(&[0, 1]);
+    assert_eq!(sim.core.wake_at(), Some(started + PLANT_FLOOR_CLEAN));
+    sim.fire();
+    // Then MARGIN × its 2 ms delays.
+    let started = sim.now;
+    sim.now += ms(2);
+    sim.answer(&[0, 1]);
+    assert_eq!(sim.core.wake_at(), Some(started + ms(2).mul_f64(MARGIN)));
+    let out = sim.fire();
+    assert_eq!(steps(&out)[0].5, [2]);
+    let v = sim.core.view();
+    assert_eq!(v.actions[&2].missing, 2);
+    assert!((v.actions[&2].wait_ms - 6.0).abs() < 1e-9);
+    assert!((v.actions[&0].wait_ms - PLANT_FLOOR_CLEAN.as_secs_f64() * 1e3).abs() < 1e-9);
+    // An agent that answers ends the wait at once.
+    sim.now += ms(1);
+    assert_eq!(steps(&sim.answer(&[0, 1, 2])).len(), 1);
 }
 
 #[test]
