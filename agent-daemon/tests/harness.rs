@@ -257,8 +257,15 @@ fn a_lost_gossip_message_takes_the_deadline_path_and_the_run_completes() {
     );
     h.run(rounds);
     let (from, to) = lost.get().expect("message 40 was sent");
+    // The receiver waited for the lost message as long as the sender's clean record
+    // justified (adaptive deadlines, the default): the clean floor, well inside the
+    // configured gossip deadline, on the simulated clock.
     let deadline = Duration::from_millis(Timing::default().gossip_deadline_ms);
-    assert!(h.now >= deadline, "the deadline ran on the simulated clock");
+    assert!(
+        h.now >= runtime::deadline::FLOOR_CLEAN && h.now < deadline,
+        "the wait ran on the simulated clock: {:?}",
+        h.now
+    );
     for (i, core) in h.cores.iter().enumerate() {
         let v = core.view();
         assert_eq!(v.round, rounds, "agent {i} kept going");

@@ -125,14 +125,15 @@ fn directly(skip: impl Fn(u64, usize) -> bool) -> Vec<Round> {
     let cfg = spec().config;
     let env = Environment::draw(&cfg);
     let mut plant = Plant::new(&cfg);
+    // A live agent's missing action is its last one held (0 before its first).
+    let mut held = vec![(0.0, 0.0); N];
     (0..ROUNDS)
         .map(|k| {
             let s = plant.state();
-            let mut actions = vec![0.0; N];
-            let mut means = vec![0.0; N];
             for i in (0..N).filter(|&i| !skip(k, i)) {
-                (actions[i], means[i]) = scripted(k, i, s);
+                held[i] = scripted(k, i, s);
             }
+            let (actions, means): (Vec<f64>, Vec<f64>) = held.iter().copied().unzip();
             let step = plant.step(&env, &actions);
             (step.s, actions, means, step.rewards, step.s_next)
         })
@@ -159,7 +160,7 @@ fn the_core_equals_the_plant_bit_for_bit() {
 }
 
 #[test]
-fn the_core_equals_the_plant_with_missing_actions_read_as_zero() {
+fn the_core_equals_the_plant_with_a_live_agents_missing_action_held() {
     // About one action in six missing, some rounds with several agents out.
     check(|k, i| (k * 31 + i as u64 * 17) % 6 == 0 || (k % 50 == 7 && i != 0));
 }

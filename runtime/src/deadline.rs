@@ -116,13 +116,13 @@ impl PeerRecord {
         if let Some(n) = &mut self.since_miss {
             *n += 1;
         }
-        self.p_hi = self.delays.quantile(QUANTILE);
+        self.p_hi = self.delays.quantile(tuneq());
     }
     /// Its message came `delay` after the round's wait began, after the round closed.
     pub fn late(&mut self, delay: Duration) {
         self.delays.push(delay);
         self.since_miss = Some(0);
-        self.p_hi = self.delays.quantile(QUANTILE);
+        self.p_hi = self.delays.quantile(tuneq());
     }
     /// A round closed without its message.
     pub fn missed(&mut self) {
@@ -147,10 +147,25 @@ impl PeerRecord {
                 } else {
                     FLOOR_LOSSY
                 };
-                self.p_hi.mul_f64(MARGIN).max(floor).min(cap)
+                let (m, slack) = tune();
+                (self.p_hi.mul_f64(m) + slack).max(floor).min(cap)
             }
         }
     }
+}
+
+// TEMP tuning knobs (removed before commit).
+fn tune() -> (f64, Duration) {
+    static T: std::sync::OnceLock<(f64, Duration)> = std::sync::OnceLock::new();
+    *T.get_or_init(|| {
+        let m = std::env::var("NETMARL_TUNE_MARGIN").ok().and_then(|v| v.parse().ok()).unwrap_or(MARGIN);
+        let s = std::env::var("NETMARL_TUNE_SLACK_US").ok().and_then(|v| v.parse().ok()).unwrap_or(0);
+        (m, Duration::from_micros(s))
+    })
+}
+fn tuneq() -> f64 {
+    static T: std::sync::OnceLock<f64> = std::sync::OnceLock::new();
+    *T.get_or_init(|| std::env::var("NETMARL_TUNE_Q").ok().and_then(|v| v.parse().ok()).unwrap_or(QUANTILE))
 }
 
 #[cfg(test)]
