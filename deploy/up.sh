@@ -54,20 +54,37 @@ printf 'NETMARL_DASHBOARD_TOKEN=%s\n' "$(cat generated/dashboard.token)" > gener
 echo "up: $FILE (project $PROJECT, N = $N$([ "$SECURE" = 1 ] && echo ', secure')$([ "$PERIOD" != 0 ] && echo ", clock $PERIOD ms"))"
 docker-compose -p "$PROJECT" -f "$FILE" --env-file generated/env up -d --remove-orphans
 echo "up: waiting for the dashboard to see $N agents alive and the run advancing"
-python3 - "$PORT" "$N" <<'PY'
-import json, sys, time, urllib.request
-port, n = sys.argv[1], int(sys.argv[2])
-deadline, first = time.time() + 180, None
+python3 - "$PORT" "$N" "$PROJECT" <<'PY'
+import json, subprocess, sys, time, urllib.request
+port, n, project = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+def get(path):
+    return json.load(urllib.request.urlopen(f"http://127.0.0.1:{port}/api/v1/{path}", timeout=2))
+start = time.time()
+deadline, first, restarted = start + 180, None, set()
 while time.time() < deadline:
     try:
-        r = json.load(urllib.request.urlopen(f"http://127.0.0.1:{port}/api/v1/run", timeout=2))
-        if r["agents_alive"] == n and r["round"]:
+        r = get("run")
+        rows = get("agents")
+        # Healthy: every agent alive and learning, and the run advancing.
+        idle = [a["id"] for a in rows if not a["steps"]]
+        if r["agents_alive"] == n and r["round"] and len(rows) == n and not idle:
             if first is None:
                 first = r["round"]
             elif r["round"] > first:
                 print(f"up: round {r['round']}, {r['rounds_per_second']:.0f} rounds/s, "
-                      f"{r['agents_alive']}/{n} agents alive")
+                      f"{r['agents_alive']}/{n} agents alive and learning")
                 sys.exit(0)
+        elif r["round"] and r["round"] > 500 and time.time() - start > 20:
+            # Rare (measured: 1 of 10 fresh starts): zenoh leaves one agent's UDP link to
+            # the plant open but unread, so the agent is alive and hears its neighbours
+            # but never gets a Step while the run goes on without it. A restart of that
+            # agent clears it; say so, once per agent.
+            for i in idle:
+                if i not in restarted:
+                    restarted.add(i)
+                    print(f"up: agent {i} is alive but has not learned after {r['round']} rounds: restarting it", file=sys.stderr)
+                    subprocess.run(["docker", "restart", f"{project}_agent-{i}_1"], check=False,
+                                   capture_output=True)
     except Exception:
         pass
     time.sleep(1)

@@ -112,14 +112,6 @@ struct GossipWait {
     started: Duration,
 }
 
-/// The last round whose gossip phase closed: a neighbour's message for it that comes now
-/// is late, and its delay is measured from `started`.
-#[derive(Clone, Copy, Debug, PartialEq)]
-struct Closed {
-    round: u64,
-    started: Duration,
-}
-
 /// One agent's round logic (see the module doc).
 #[derive(Debug)]
 pub struct AgentCore {
@@ -138,8 +130,9 @@ pub struct AgentCore {
     deadlines: Deadlines,
     /// Each agent's record as this agent's neighbour (indexed by id).
     records: Vec<PeerRecord>,
-    /// The last closed gossip phase (late messages are judged against it).
-    closed: Option<Closed>,
+    /// The last round whose gossip phase closed: a neighbour's message for it that comes
+    /// now is late, and marks the neighbour's record.
+    closed: Option<u64>,
     /// How long readiness waits for the other agents.
     start_timeout: Duration,
     /// Checkpoint every this many rounds (≥ 1).
@@ -264,17 +257,35 @@ impl AgentCore {
             ev if self.wait.is_some() => {
                 // The round loop is busy with this round's gossip: later rounds wait
                 // their turn, in arrival order.
+                self.cut_short_by(&ev, now);
                 if self.deferred.len() == DEFERRED_EVENTS {
                     self.deferred.pop_front();
                     self.view.counters.events_dropped += 1;
                     self.dirty = true;
                 }
                 self.deferred.push_back(ev);
-                Ok(())
+                self.progress(now, out)
             }
             ev => {
                 self.apply(ev, out)?;
                 self.progress(now, out)
+            }
+        }
+    }
+
+    /// A step of a later round than the one whose gossip is awaited means the plant
+    /// closed the round this agent's next action is for without it: waiting on would only
+    /// make the agent later still (and its neighbours, which wait for its gossip, later
+    /// with it), so the wait ends now and the agent catches up.
+    fn cut_short_by(&mut self, ev: &Event, now: Duration) {
+        let Some(wait) = &mut self.wait else {
+            return;
+        };
+        if let Event::Plant(PlantMsg::Step { round, .. }) = ev
+            && *round > wait.round
+        {
+            for (_, until) in &mut wait.intended {
+                *until = (*until).min(now);
             }
         }
     }
@@ -486,10 +497,7 @@ impl AgentCore {
     /// Ends the gossip phase: mix with what arrived for the round, then finish it.
     fn end_wait(&mut self, now: Duration, out: &mut Vec<Command>) -> Outcome {
         let wait = self.wait.take().expect("a gossip phase is in progress");
-        self.closed = Some(Closed {
-            round: wait.round,
-            started: wait.started,
-        });
+        self.closed = Some(wait.round);
         let heard: Vec<&GossipMsg> = wait
             .intended
             .iter()
@@ -563,7 +571,7 @@ impl AgentCore {
             }
             let rec = &self.records[j];
             edge.wait_ms = millis(rec.wait(self.deadlines, self.gossip_deadline, FLOOR_CLEAN));
-            edge.delay_p99_ms = millis(rec.p99());
+            edge.delay_p90_ms = millis(rec.p90());
         }
         timed_out
     }
@@ -641,7 +649,7 @@ impl AgentCore {
         let verdict = if msg.from >= self.n || msg.from == self.me {
             Some(Reject::Sender)
         } else if msg.round < self.round_now {
-            self.late(now, &msg);
+            self.late(&msg);
             return Ok(());
         } else if msg.round > self.round_now + GOSSIP_AHEAD {
             Some(Reject::Future)
@@ -667,11 +675,11 @@ impl AgentCore {
 
     /// A neighbour's gossip for a round this agent already closed: counted as late on its
     /// edge (and in its record when it is for the round just closed), never mixed.
-    fn late(&mut self, now: Duration, msg: &GossipMsg) {
+    fn late(&mut self, msg: &GossipMsg) {
         self.dirty = true;
         self.view.edges.entry(msg.from).or_default().late += 1;
-        if let Some(c) = self.closed.filter(|c| c.round == msg.round) {
-            self.records[msg.from].late(now.saturating_sub(c.started));
+        if self.closed == Some(msg.round) {
+            self.records[msg.from].late();
         }
     }
 
@@ -1257,18 +1265,19 @@ mod tests {
         let mut rig = Rig::running(3, 100, 2);
         rig.step(2);
         rig.reward(2);
-        // The plant moved on without this agent, then restarted.
-        let mut out = rig.step(3);
-        out.extend(rig.reward(3));
-        out.extend(rig.prompt(3));
-        assert!(actions(&out).is_empty(), "all deferred: {out:?}");
-        rig.gossip(1, 2);
-        let out = rig.gossip(2, 2);
-        // Round 2 ends (action 3), round 3 is processed (its step starts where round 2
-        // ended: gossip), ... and the Prompt waits for round 3's gossip.
+        // The plant moved on without this agent: its Step 3 ends round 2's wait at once
+        // (mixing without the two silent neighbours) ...
+        let out = rig.step(3);
         assert_eq!(actions(&out), [3]);
+        assert_eq!(rig.core.view().missing, [1, 2]);
+        // ... and round 3 runs as soon as its reward is here.
+        let out = rig.reward(3);
         assert_eq!(gossip_to(&out), [1, 2]);
-        let out = rig.fire();
+        // The plant restarted: its Prompt waits for round 3's gossip, in order.
+        let out = rig.prompt(3);
+        assert!(actions(&out).is_empty(), "deferred: {out:?}");
+        rig.gossip(1, 3);
+        let out = rig.gossip(2, 3);
         assert_eq!(
             actions(&out),
             [4, 3],
@@ -1374,8 +1383,9 @@ mod tests {
         let mut rig = Rig::running(3, 100, 1);
         rig.step(1);
         rig.reward(1);
+        // Rewards of later rounds (a later Step would end the wait instead).
         for r in 0..DEFERRED_EVENTS as u64 + 5 {
-            rig.step(100 + r);
+            rig.reward(100 + r);
         }
         assert_eq!(rig.core.deferred.len(), DEFERRED_EVENTS);
         let out = rig.gossip(1, 1);
@@ -1469,7 +1479,7 @@ mod tests {
 
     #[test]
     fn adaptive_waits_cut_a_clean_neighbour_at_the_clean_floor_then_follow_its_delays() {
-        use runtime::deadline::{FLOOR_CLEAN, MARGIN};
+        use runtime::deadline::{FLOOR_CLEAN, SLACK};
         let mut rig = adaptive(3, 5, 1);
         // Agent 2's round-6 message is lost: with a clean record it gets the clean floor.
         let started = rig.now;
@@ -1484,10 +1494,10 @@ mod tests {
         assert_eq!(v.missing, [2]);
         assert_eq!(v.edges[&2].missing, 1);
         assert_eq!(v.edges[&1].delivered, 6);
-        // Now it has missed: it is waited for MARGIN × its 1 ms delays, no longer.
-        let tight = Duration::from_millis(1).mul_f64(MARGIN);
+        // Now it has missed: it is waited for the p90 of its 1 ms delays plus the slack.
+        let tight = Duration::from_millis(1) + SLACK;
         assert!(
-            (v.edges[&2].wait_ms - 3.0).abs() < 1e-9,
+            (v.edges[&2].wait_ms - tight.as_secs_f64() * 1e3).abs() < 1e-9,
             "{:?}",
             v.edges[&2]
         );
@@ -1500,7 +1510,7 @@ mod tests {
         assert_eq!(actions(&out), [8]);
         assert_eq!(view(&out).missing, [2]);
         // Its round-7 message comes 10 ms after the round began: late, never mixed, and
-        // its delay raises the next wait to MARGIN × 10 ms.
+        // not a sample: the next wait is the same.
         rig.now = started + Duration::from_millis(10);
         let out = rig.gossip(2, 7);
         let v = view(&out);
@@ -1510,10 +1520,7 @@ mod tests {
         rig.step(8);
         rig.reward(8);
         rig.gossip(1, 8);
-        assert_eq!(
-            rig.core.wake_at(),
-            Some(started + Duration::from_millis(10).mul_f64(MARGIN))
-        );
+        assert_eq!(rig.core.wake_at(), Some(started + tight));
         // Agent 1, clean all along, never waited on: one that delivers ends the round.
         let out = rig.gossip(2, 8);
         assert_eq!(actions(&out), [9]);
@@ -1522,12 +1529,16 @@ mod tests {
 
     #[test]
     fn adaptive_waits_never_exceed_the_configured_deadline() {
-        let mut rig = adaptive(3, 3, 300);
+        // A clock of 60 ms caps the gossip wait at 30 ms: under the 50 ms a clean
+        // neighbour would otherwise get, so the cap is what is armed.
+        let mut rig = Rig::running_with(&spec_with(3, 100, Deadlines::Adaptive, 60), 1);
         let started = rig.now;
-        rig.step(4);
-        rig.reward(4);
-        // 3 × 300 ms is over the 400 ms deadline: the deadline caps it.
-        assert_eq!(rig.core.wake_at(), Some(started + DEADLINE));
+        rig.step(1);
+        rig.reward(1);
+        assert_eq!(
+            rig.core.wake_at(),
+            Some(started + Duration::from_millis(30))
+        );
     }
 
     #[test]

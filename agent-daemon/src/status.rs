@@ -158,12 +158,12 @@ impl runtime::http::Status for AgentStatus {
 
 type Labels = Vec<(String, String)>;
 
-/// Per intended neighbour: its gossip by outcome, the wait armed for it and the 99th
-/// percentile of its arrival delays.
+/// Per intended neighbour: its gossip by outcome, the wait armed for it and the 90th
+/// percentile of its in-time arrival delays.
 fn edge_metrics(reg: &mut Registry, v: &AgentView) {
     let messages = Family::<Labels, Counter<u64>>::default();
     let wait = Family::<Labels, Gauge<f64, std::sync::atomic::AtomicU64>>::default();
-    let p99 = Family::<Labels, Gauge<f64, std::sync::atomic::AtomicU64>>::default();
+    let p90 = Family::<Labels, Gauge<f64, std::sync::atomic::AtomicU64>>::default();
     for (j, e) in &v.edges {
         let from = ("from".to_owned(), j.to_string());
         for (outcome, n) in [
@@ -179,7 +179,7 @@ fn edge_metrics(reg: &mut Registry, v: &AgentView) {
                 .inc_by(n);
         }
         wait.get_or_create(&vec![from.clone()]).set(e.wait_ms / 1e3);
-        p99.get_or_create(&vec![from]).set(e.delay_p99_ms / 1e3);
+        p90.get_or_create(&vec![from]).set(e.delay_p90_ms / 1e3);
     }
     reg.register(
         "netmarl_agent_edge_gossip",
@@ -192,9 +192,9 @@ fn edge_metrics(reg: &mut Registry, v: &AgentView) {
         wait,
     );
     reg.register(
-        "netmarl_agent_edge_delay_p99_seconds",
-        "99th percentile of a neighbour's recent gossip arrival delays",
-        p99,
+        "netmarl_agent_edge_delay_p90_seconds",
+        "90th percentile of a neighbour's recent in-time gossip arrival delays",
+        p90,
     );
 }
 
@@ -235,7 +235,7 @@ mod tests {
                 late: 1,
                 missing: 2,
                 wait_ms: 3.0,
-                delay_p99_ms: 1.0,
+                delay_p90_ms: 1.0,
             },
         );
         let status = AgentStatus::new(view, dropped);
@@ -282,7 +282,7 @@ mod tests {
             r#"netmarl_agent_edge_gossip_total{agent="2",from="1",outcome="late"} 1"#,
             r#"netmarl_agent_edge_gossip_total{agent="2",from="1",outcome="missing"} 2"#,
             r#"netmarl_agent_edge_wait_seconds{agent="2",from="1"} 0.003"#,
-            r#"netmarl_agent_edge_delay_p99_seconds{agent="2",from="1"} 0.001"#,
+            r#"netmarl_agent_edge_delay_p90_seconds{agent="2",from="1"} 0.001"#,
         ] {
             assert!(text.contains(line), "{line}: {text}");
         }

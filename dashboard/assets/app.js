@@ -148,7 +148,7 @@ function describe(d, polls) {
   const w = d.window;
   return `${d.from} → ${d.to}: ${w.delivered} delivered, ${w.missing} missing (${w.late} of them late) in the last ${polls} polls` +
     ` = ${pct(d.missing_ratio)} missing${d.lossy ? " — LOSSY" : ""}; since start ${d.total.delivered} / ${d.total.late} / ${d.total.missing};` +
-    ` wait ${fmt(d.wait_ms, 1)} ms, delay p99 ${fmt(d.delay_p99_ms, 1)} ms`;
+    ` wait ${fmt(d.wait_ms, 1)} ms, delay p90 ${fmt(d.delay_p90_ms, 1)} ms`;
 }
 
 function drawGraph(topo, loss) {
@@ -233,7 +233,7 @@ function drawEdgeTable(loss) {
     tr.dataset.from = d.from; tr.dataset.to = d.to;
     const cells = [`${d.from} → ${d.to}`, d.window.delivered + d.window.missing, d.window.delivered,
       d.window.late, d.window.missing, pct(d.missing_ratio), d.lossy ? "lossy" : "",
-      `${d.total.delivered} / ${d.total.late} / ${d.total.missing}`, fmt(d.wait_ms, 1), fmt(d.delay_p99_ms, 1)];
+      `${d.total.delivered} / ${d.total.late} / ${d.total.missing}`, fmt(d.wait_ms, 1), fmt(d.delay_p90_ms, 1)];
     cells.forEach((v) => {
       const td = document.createElement("td");
       td.textContent = String(v);

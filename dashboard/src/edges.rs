@@ -117,8 +117,8 @@ pub struct EdgeLoss {
     pub total: Tally,
     /// The wait the receiver arms for the sender now, ms.
     pub wait_ms: f64,
-    /// 99th percentile of the sender's recent arrival delays at the receiver, ms.
-    pub delay_p99_ms: f64,
+    /// 90th percentile of the sender's recent in-time arrival delays at the receiver, ms.
+    pub delay_p90_ms: f64,
 }
 
 /// `GET /api/v1/edges`.
@@ -205,7 +205,7 @@ impl EdgeWindow {
                     lossy: rounds >= MIN_ROUNDS && missing_ratio.is_some_and(|r| r >= LOSSY_RATIO),
                     total: now.map(Tally::of).unwrap_or_default(),
                     wait_ms: now.map_or(0.0, |e| e.wait_ms),
-                    delay_p99_ms: now.map_or(0.0, |e| e.delay_p99_ms),
+                    delay_p90_ms: now.map_or(0.0, |e| e.delay_p90_ms),
                 });
             }
         }
@@ -237,7 +237,7 @@ mod tests {
                     late,
                     missing,
                     wait_ms: 1.0,
-                    delay_p99_ms: 0.5,
+                    delay_p90_ms: 0.5,
                 },
             );
         }

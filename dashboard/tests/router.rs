@@ -576,7 +576,7 @@ fn polled(i: usize, k: usize, polls: u64, per_poll: &[(usize, u64, u64, u64)]) -
             late: late * polls,
             missing: missing * polls,
             wait_ms: 12.5,
-            delay_p99_ms: 3.25,
+            delay_p90_ms: 3.25,
         };
         v.edges.insert(j, e);
     }
@@ -625,7 +625,7 @@ async fn a_chronically_lossy_edge_is_flagged_over_the_recent_polls_only() {
         serde_json::json!({"delivered": 84, "late": 18, "missing": 36})
     );
     assert_eq!(
-        (bad["wait_ms"].as_f64(), bad["delay_p99_ms"].as_f64()),
+        (bad["wait_ms"].as_f64(), bad["delay_p90_ms"].as_f64()),
         (Some(12.5), Some(3.25))
     );
     let good = edge(&edges, 1, 0);

@@ -373,8 +373,8 @@ pub struct PlantCore {
     records: Vec<PeerRecord>,
     /// When the wait for each agent's action ends in the open round (barrier mode).
     until: Vec<Duration>,
-    /// The last closed round and when it started (late actions are judged against it).
-    closed: Option<(u64, Duration)>,
+    /// The last closed round (a late action for it marks its agent's record).
+    closed: Option<u64>,
     /// Clock mode: the next tick, and when the last one fired (none after a pause).
     next_tick: Option<Duration>,
     last_tick: Option<Duration>,
@@ -623,7 +623,7 @@ impl PlantCore {
             return;
         };
         if reason == Reject::Stale {
-            self.late(now, &msg);
+            self.late(&msg);
         }
         let count = match reason {
             Reject::Stale => &mut self.rejects.stale,
@@ -682,14 +682,10 @@ impl PlantCore {
 
     /// An action for the round just closed (or an older one): late on its agent's edge,
     /// and in its record when it is for the round just closed.
-    fn late(&mut self, now: Duration, msg: &ActionMsg) {
-        let edge = self.view.actions.entry(msg.agent).or_default();
-        edge.late += 1;
-        if let Some((round, started)) = self.closed.filter(|(r, _)| *r == msg.round) {
-            debug_assert_eq!(round, msg.round);
-            let rec = &mut self.records[msg.agent];
-            rec.late(now.saturating_sub(started));
-            edge.delay_p99_ms = millis(rec.p99());
+    fn late(&mut self, msg: &ActionMsg) {
+        self.view.actions.entry(msg.agent).or_default().late += 1;
+        if self.closed == Some(msg.round) {
+            self.records[msg.agent].late();
         }
     }
 
@@ -735,7 +731,7 @@ impl PlantCore {
             }
             (actions[i], means[i]) = self.held[i];
             edge.wait_ms = millis(rec.wait(self.timing.deadlines, cap, PLANT_FLOOR_CLEAN));
-            edge.delay_p99_ms = millis(rec.p99());
+            edge.delay_p90_ms = millis(rec.p90());
         }
         (actions, means, missing)
     }
@@ -746,7 +742,7 @@ impl PlantCore {
         debug_assert_eq!(c.round, self.round, "collecting the open round");
         let waited = now.saturating_sub(c.started);
         out.push(Command::ActionWait(waited));
-        self.closed = Some((c.round, c.started));
+        self.closed = Some(c.round);
         let (actions, means, missing) = self.joint_action(&c);
         let step = self.plant.step(&self.env, &actions);
         let rbar = step.rewards.iter().sum::<f64>() / self.n as f64;

@@ -179,7 +179,7 @@ mod tests {
                         late: 1,
                         missing: 1,
                         wait_ms: 4.0,
-                        delay_p99_ms: 1.0,
+                        delay_p90_ms: 1.0,
                     },
                 )]
                 .into_iter()

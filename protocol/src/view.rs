@@ -79,8 +79,8 @@ pub struct EdgeCounters {
     /// The wait armed for this peer now, milliseconds (the configured deadline, or less
     /// when deadlines adapt).
     pub wait_ms: f64,
-    /// The 99th percentile of the peer's recent arrival delays, milliseconds.
-    pub delay_p99_ms: f64,
+    /// The 90th percentile of the peer's recent in-time arrival delays, milliseconds.
+    pub delay_p90_ms: f64,
 }
 
 /// Event counters of one agent.
@@ -174,7 +174,7 @@ pub fn decode_state(
                 &v.counters.gossip_ms_sum,
             ])
             .copied()
-            .chain(v.edges.values().flat_map(|e| [e.wait_ms, e.delay_p99_ms])),
+            .chain(v.edges.values().flat_map(|e| [e.wait_ms, e.delay_p90_ms])),
     )?;
     Ok(v)
 }
@@ -290,7 +290,7 @@ mod tests {
                         late: u64::MAX,
                         missing: u64::MAX,
                         wait_ms: worst,
-                        delay_p99_ms: worst,
+                        delay_p90_ms: worst,
                     };
                     (j, e)
                 })

@@ -5,7 +5,7 @@
 //! The rule, per peer (an agent's neighbour for gossip, an agent for the plant's actions):
 //!
 //! ```text
-//! wait = min(cap, max(floor, MARGIN × p99 of the peer's last WINDOW arrival delays))
+//! wait = min(cap, max(floor, p90 of the peer's last WINDOW in-time arrival delays + SLACK))
 //! floor = the clean floor  if none of the peer's last PROBATION messages missed its round
 //!         FLOOR_LOSSY      otherwise
 //! ```
@@ -17,10 +17,11 @@
 //! the simulator) unless one comes more than that late, which on a loaded host is rare;
 //! the first miss of a link that turned lossy costs that much once. Once a peer has
 //! missed, waiting beyond its usual delay mostly waits for a message the link dropped (a
-//! best-effort link never retransmits), so the wait tightens to its delays times the
-//! margin, floored at [`FLOOR_LOSSY`] for scheduling noise. A late message (one that
-//! arrived after its round closed) enters the delays, so a slow link is waited for longer
-//! next time, up to the cap.
+//! best-effort link never retransmits), so the wait tightens to its delays' p90 plus
+//! [`SLACK`], floored at [`FLOOR_LOSSY`] for scheduling noise. A late message (one that
+//! arrived after its round closed) is counted and marks the record, but its delay is not
+//! a sample ([`PeerRecord::late`] says why): a link that turned slow beyond its wait
+//! shows as missing and late edges, never as a stall.
 
 use std::collections::VecDeque;
 use std::time::Duration;
@@ -30,9 +31,9 @@ pub use protocol::Deadlines;
 /// Arrival delays kept per peer.
 pub const WINDOW: usize = 128;
 /// The quantile of the delays the wait is built on.
-pub const QUANTILE: f64 = 0.99;
-/// How many times the quantile a peer is waited for.
-pub const MARGIN: f64 = 3.0;
+pub const QUANTILE: f64 = 0.9;
+/// Added to the quantile: scheduling noise.
+pub const SLACK: Duration = Duration::from_millis(1);
 /// Least wait of an agent for a neighbour with a clean record.
 pub const FLOOR_CLEAN: Duration = Duration::from_millis(50);
 /// Least wait of the plant for an agent with a clean record: twice an agent's, which the
@@ -116,13 +117,17 @@ impl PeerRecord {
         if let Some(n) = &mut self.since_miss {
             *n += 1;
         }
-        self.p_hi = self.delays.quantile(tuneq());
+        self.p_hi = self.delays.quantile(QUANTILE);
     }
-    /// Its message came `delay` after the round's wait began, after the round closed.
-    pub fn late(&mut self, delay: Duration) {
-        self.delays.push(delay);
+    /// Its message came after the round closed. Its delay is not a sample: the waits of
+    /// the peers of a round are coupled (an agent that waited longer answers the plant
+    /// later, and the plant's next round starts later for everyone), so feeding late
+    /// delays back made each late message raise the next wait by the margin, until every
+    /// wait sat at its cap (measured: 20 % loss on one of 8 agents, waits of 400 ms and
+    /// 3 % of the fault-free pace). A link that turned slow shows as missing and late
+    /// edges instead; its in-time deliveries still raise its wait.
+    pub fn late(&mut self) {
         self.since_miss = Some(0);
-        self.p_hi = self.delays.quantile(tuneq());
     }
     /// A round closed without its message.
     pub fn missed(&mut self) {
@@ -132,8 +137,8 @@ impl PeerRecord {
     pub fn clean(&self) -> bool {
         self.since_miss.is_none_or(|n| n >= PROBATION)
     }
-    /// The [`QUANTILE`] of its recent delays.
-    pub fn p99(&self) -> Duration {
+    /// The [`QUANTILE`] of its recent in-time delays (p90).
+    pub fn p90(&self) -> Duration {
         self.p_hi
     }
     /// How long to wait for it (the module doc), `cap` being the configured deadline and
@@ -147,25 +152,10 @@ impl PeerRecord {
                 } else {
                     FLOOR_LOSSY
                 };
-                let (m, slack) = tune();
-                (self.p_hi.mul_f64(m) + slack).max(floor).min(cap)
+                (self.p_hi + SLACK).max(floor).min(cap)
             }
         }
     }
-}
-
-// TEMP tuning knobs (removed before commit).
-fn tune() -> (f64, Duration) {
-    static T: std::sync::OnceLock<(f64, Duration)> = std::sync::OnceLock::new();
-    *T.get_or_init(|| {
-        let m = std::env::var("NETMARL_TUNE_MARGIN").ok().and_then(|v| v.parse().ok()).unwrap_or(MARGIN);
-        let s = std::env::var("NETMARL_TUNE_SLACK_US").ok().and_then(|v| v.parse().ok()).unwrap_or(0);
-        (m, Duration::from_micros(s))
-    })
-}
-fn tuneq() -> f64 {
-    static T: std::sync::OnceLock<f64> = std::sync::OnceLock::new();
-    *T.get_or_init(|| std::env::var("NETMARL_TUNE_Q").ok().and_then(|v| v.parse().ok()).unwrap_or(QUANTILE))
 }
 
 #[cfg(test)]
@@ -212,8 +202,10 @@ mod tests {
             p.arrived(ms(5));
         }
         assert_eq!(p.wait(Deadlines::Adaptive, cap, FLOOR_CLEAN), ms(15));
-        p.late(ms(300));
-        assert_eq!(p.wait(Deadlines::Adaptive, cap, FLOOR_CLEAN), cap);
+        // A late message marks the record but is not a sample: the wait stays.
+        p.late();
+        assert!(!p.clean());
+        assert_eq!(p.wait(Deadlines::Adaptive, cap, FLOOR_CLEAN), ms(15));
         // PROBATION messages in time make the record clean again.
         for _ in 0..PROBATION {
             p.arrived(ms(1));

@@ -658,7 +658,7 @@ fn a_missing_action_of_a_live_agent_is_held_and_of_a_gone_one_reads_zero() {
 
 #[test]
 fn adaptive_waits_close_a_round_at_each_agents_own_wait() {
-    use runtime::deadline::{MARGIN, PLANT_FLOOR_CLEAN};
+    use runtime::deadline::{PLANT_FLOOR_CLEAN, SLACK};
     let mut spec = spec(N);
     spec.timing.action_deadline_ms = 1000;
     spec.timing.deadlines = protocol::Deadlines::Adaptive;
@@ -674,16 +674,16 @@ fn adaptive_waits_close_a_round_at_each_agents_own_wait() {
     sim.answer(&[0, 1]);
     assert_eq!(sim.core.wake_at(), Some(started + PLANT_FLOOR_CLEAN));
     sim.fire();
-    // Then MARGIN × its 2 ms delays.
+    // Then the p90 of its 2 ms delays plus the slack.
     let started = sim.now;
     sim.now += ms(2);
     sim.answer(&[0, 1]);
-    assert_eq!(sim.core.wake_at(), Some(started + ms(2).mul_f64(MARGIN)));
+    assert_eq!(sim.core.wake_at(), Some(started + ms(2) + SLACK));
     let out = sim.fire();
     assert_eq!(steps(&out)[0].5, [2]);
     let v = sim.core.view();
     assert_eq!(v.actions[&2].missing, 2);
-    assert!((v.actions[&2].wait_ms - 6.0).abs() < 1e-9);
+    assert!((v.actions[&2].wait_ms - (ms(2) + SLACK).as_secs_f64() * 1e3).abs() < 1e-9);
     assert!((v.actions[&0].wait_ms - PLANT_FLOOR_CLEAN.as_secs_f64() * 1e3).abs() < 1e-9);
     // An agent that answers ends the wait at once.
     sim.now += ms(1);
