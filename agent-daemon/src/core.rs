@@ -485,10 +485,7 @@ impl AgentCore {
             .iter()
             .filter(|(j, _)| {
                 self.alive.contains(j)
-                    && !self
-                        .inbox
-                        .get(j)
-                        .is_some_and(|(m, _)| m.round >= wait.round)
+                    && self.inbox.get(j).is_none_or(|(m, _)| m.round < wait.round)
             })
             .map(|&(_, until)| until)
             .max()

@@ -443,7 +443,7 @@ class Suite:
 
     # Progress held under loss, from the compose stack (N = 8, agent 4 lossy, full graph)
     # with the p90 + 1 ms waits, 2026-12-16, rounds/s during as a share of before:
-    # 10 %: 66 %; 20 %: 55 %, 58 %; 40 %: 70 %, 73 %; agent <-> plant 20 %: 54 %. Each row
+    # 10 %: 66 %; 20 %: 55 %; 40 %: 58 %, 70 %; agent <-> plant 20 %: 54 %, 73 %. Each row
     # asserts about 15 points under its lowest figure (the host's pace varies by that
     # much between runs): 40 %, 40 %, 30 % (the figure at 40 % loss) and 35 %.
     def _lossy(self, row, p, peer=None, min_ratio=0.4):

@@ -126,7 +126,7 @@ fn directly(skip: impl Fn(u64, usize) -> bool) -> Vec<Round> {
     let env = Environment::draw(&cfg);
     let mut plant = Plant::new(&cfg);
     // A live agent's missing action is its last one held (0 before its first).
-    let mut held = vec![(0.0, 0.0); N];
+    let mut held = [(0.0, 0.0); N];
     (0..ROUNDS)
         .map(|k| {
             let s = plant.state();
