@@ -300,6 +300,7 @@ mod tests {
         ("--gossip-deadline-ms", "123"),
         ("--action-deadline-ms", "456"),
         ("--period-ms", "7"),
+        ("--deadlines", "fixed"),
         ("--start-timeout-ms", "8900"),
         ("--checkpoint-every", "11"),
     ];

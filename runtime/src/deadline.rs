@@ -201,11 +201,11 @@ mod tests {
         for _ in 0..10 {
             p.arrived(ms(5));
         }
-        assert_eq!(p.wait(Deadlines::Adaptive, cap, FLOOR_CLEAN), ms(15));
+        assert_eq!(p.wait(Deadlines::Adaptive, cap, FLOOR_CLEAN), ms(5) + SLACK);
         // A late message marks the record but is not a sample: the wait stays.
         p.late();
         assert!(!p.clean());
-        assert_eq!(p.wait(Deadlines::Adaptive, cap, FLOOR_CLEAN), ms(15));
+        assert_eq!(p.wait(Deadlines::Adaptive, cap, FLOOR_CLEAN), ms(5) + SLACK);
         // PROBATION messages in time make the record clean again.
         for _ in 0..PROBATION {
             p.arrived(ms(1));
