@@ -43,8 +43,12 @@ use crate::Keys;
 /// The default log filter of every netmarl process: zenoh at warn, less two warnings a
 /// secure run prints per link by design: host names are not verified (identity is the
 /// certificate's CN, which the ACL checks on both ends), and "multiple network interfaces"
-/// from the ACL (its subjects never name an interface, so every interface matches).
-pub const DEFAULT_LOG_FILTER: &str = "info,zenoh=warn,zenoh_link_commons::quic::utils=error,zenoh::net::routing::interceptor::access_control=error";
+/// from the ACL (its subjects never name an interface, so every interface matches); and the
+/// lossy lane's startup race: a best-effort message on the UDP link can overtake the
+/// declaration of its key expression on the TCP link, and zenoh drops it with an ERROR
+/// "Route data with unknown scope" (a per-round message lost once, which the round
+/// protocol handles as any loss).
+pub const DEFAULT_LOG_FILTER: &str = "info,zenoh=warn,zenoh_link_commons::quic::utils=error,zenoh::net::routing::interceptor::access_control=error,zenoh::net::routing::dispatcher::pubsub=off";
 
 /// The CA certificate's file name in a key directory.
 pub const CA_FILE: &str = "ca.cert.pem";
