@@ -6,7 +6,6 @@ use std::sync::{Arc, Mutex};
 
 use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::family::Family;
-use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::Histogram;
 use prometheus_client::registry::Registry;
 use protocol::{AgentView, Reject, RejectCounters};
@@ -156,45 +155,25 @@ impl runtime::http::Status for AgentStatus {
     }
 }
 
-type Labels = Vec<(String, String)>;
-
 /// Per intended neighbour: its gossip by outcome, the wait armed for it and the 90th
 /// percentile of its in-time arrival delays.
 fn edge_metrics(reg: &mut Registry, v: &AgentView) {
-    let messages = Family::<Labels, Counter<u64>>::default();
-    let wait = Family::<Labels, Gauge<f64, std::sync::atomic::AtomicU64>>::default();
-    let p90 = Family::<Labels, Gauge<f64, std::sync::atomic::AtomicU64>>::default();
-    for (j, e) in &v.edges {
-        let from = ("from".to_owned(), j.to_string());
-        for (outcome, n) in [
-            ("delivered", e.delivered),
-            ("late", e.late),
-            ("missing", e.missing),
-        ] {
-            messages
-                .get_or_create(&vec![
-                    from.clone(),
-                    ("outcome".to_owned(), outcome.to_owned()),
-                ])
-                .inc_by(n);
-        }
-        wait.get_or_create(&vec![from.clone()]).set(e.wait_ms / 1e3);
-        p90.get_or_create(&vec![from]).set(e.delay_p90_ms / 1e3);
-    }
-    reg.register(
-        "netmarl_agent_edge_gossip",
-        "A neighbour's gossip by outcome: delivered in its round, late (after the round closed; also counted missing), missing",
-        messages,
-    );
-    reg.register(
-        "netmarl_agent_edge_wait_seconds",
-        "How long this agent waits for a neighbour's gossip now",
-        wait,
-    );
-    reg.register(
-        "netmarl_agent_edge_delay_p90_seconds",
-        "90th percentile of a neighbour's recent in-time gossip arrival delays",
-        p90,
+    runtime::metrics::edges(
+        reg,
+        "from",
+        &v.edges,
+        (
+            "netmarl_agent_edge_gossip",
+            "A neighbour's gossip by outcome: delivered in its round, late (after the round closed; also counted missing), missing",
+        ),
+        (
+            "netmarl_agent_edge_wait_seconds",
+            "How long this agent waits for a neighbour's gossip now",
+        ),
+        Some((
+            "netmarl_agent_edge_delay_p90_seconds",
+            "90th percentile of a neighbour's recent in-time gossip arrival delays",
+        )),
     );
 }
 

@@ -5,7 +5,6 @@ use std::sync::Mutex;
 
 use std::sync::atomic::AtomicU64;
 
-use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::Histogram;
@@ -119,33 +118,19 @@ fn clock_metrics(reg: &mut Registry, v: &crate::core::PlantView) {
 
 /// Per agent: its actions by outcome and the wait armed for it.
 fn action_metrics(reg: &mut Registry, v: &crate::core::PlantView) {
-    let messages = Family::<Labels, Counter<u64>>::default();
-    let wait = Family::<Labels, FloatGauge>::default();
-    for (i, e) in &v.actions {
-        let agent = ("agent".to_owned(), i.to_string());
-        for (outcome, n) in [
-            ("delivered", e.delivered),
-            ("late", e.late),
-            ("missing", e.missing),
-        ] {
-            messages
-                .get_or_create(&vec![
-                    agent.clone(),
-                    ("outcome".to_owned(), outcome.to_owned()),
-                ])
-                .inc_by(n);
-        }
-        wait.get_or_create(&vec![agent]).set(e.wait_ms / 1e3);
-    }
-    reg.register(
-        "netmarl_plant_agent_actions",
-        "An agent's actions by outcome: delivered in their round, late (after it closed; also counted missing), missing",
-        messages,
-    );
-    reg.register(
-        "netmarl_plant_agent_wait_seconds",
-        "How long the plant waits for an agent's action now",
-        wait,
+    runtime::metrics::edges(
+        reg,
+        "agent",
+        &v.actions,
+        (
+            "netmarl_plant_agent_actions",
+            "An agent's actions by outcome: delivered in their round, late (after it closed; also counted missing), missing",
+        ),
+        (
+            "netmarl_plant_agent_wait_seconds",
+            "How long the plant waits for an agent's action now",
+        ),
+        None,
     );
 }
 

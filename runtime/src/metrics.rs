@@ -5,6 +5,7 @@ use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use prometheus_client::encoding::text::encode;
 use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
 use prometheus_client::registry::Registry;
@@ -51,5 +52,51 @@ pub fn response(reg: &Registry) -> Response {
     match render(reg) {
         Ok(text) => (StatusCode::OK, [(header::CONTENT_TYPE, OPENMETRICS)], text).into_response(),
         Err(_) => (StatusCode::INTERNAL_SERVER_ERROR, "encoding failed\n").into_response(),
+    }
+}
+
+/// A metric's name and help text.
+pub type Described<'a> = (&'a str, &'a str);
+
+/// Registers one peer's edges per `label` value (`from` for an agent's neighbours, `agent`
+/// for the plant's agents): the messages by outcome (delivered / late / missing), the wait
+/// armed for the peer in seconds, and, when `delay` names it, the quantile of its in-time
+/// delays in seconds.
+pub fn edges(
+    reg: &mut Registry,
+    label: &str,
+    edges: &std::collections::BTreeMap<usize, protocol::EdgeCounters>,
+    messages: Described<'_>,
+    wait: Described<'_>,
+    delay: Option<Described<'_>>,
+) {
+    type Labels = Vec<(String, String)>;
+    type FloatGauge = Gauge<f64, std::sync::atomic::AtomicU64>;
+    let by_outcome = Family::<Labels, Counter<u64>>::default();
+    let waits = Family::<Labels, FloatGauge>::default();
+    let delays = Family::<Labels, FloatGauge>::default();
+    for (peer, e) in edges {
+        let peer = (label.to_owned(), peer.to_string());
+        for (outcome, n) in [
+            ("delivered", e.delivered),
+            ("late", e.late),
+            ("missing", e.missing),
+        ] {
+            by_outcome
+                .get_or_create(&vec![
+                    peer.clone(),
+                    ("outcome".to_owned(), outcome.to_owned()),
+                ])
+                .inc_by(n);
+        }
+        waits
+            .get_or_create(&vec![peer.clone()])
+            .set(e.wait_ms / 1e3);
+        delays.get_or_create(&vec![peer]).set(e.delay_p90_ms / 1e3);
+    }
+    reg.register(messages.0, messages.1, by_outcome);
+    reg.register(wait.0, wait.1, waits);
+    if let Some((name, help)) = delay {
+        reg.register(name, help, delays);
     }
 }
