@@ -36,6 +36,11 @@ pub const PENDING_ROUNDS: usize = 8;
 pub const DEFERRED_EVENTS: usize = 64;
 /// Rounds ahead of the current one whose gossip is kept (a neighbour may run ahead).
 pub const GOSSIP_AHEAD: u64 = 2;
+/// Rounds behind the current one whose gossip is counted as `late` on its edge (a slow
+/// or lossy link). Older gossip is no late delivery but a replay or a neighbour that
+/// restarted from an older checkpoint: rejected as `stale` and kept off the edge counters,
+/// so an old message replayed cannot paint a healthy edge as lossy.
+pub const GOSSIP_LATE_BEHIND: u64 = 64;
 
 /// Everything that can happen to an agent.
 #[derive(Clone, Debug, PartialEq)]
@@ -645,6 +650,8 @@ impl AgentCore {
     fn on_gossip(&mut self, now: Duration, msg: GossipMsg, out: &mut Vec<Command>) -> Outcome {
         let verdict = if msg.from >= self.n || msg.from == self.me {
             Some(Reject::Sender)
+        } else if msg.round + GOSSIP_LATE_BEHIND < self.round_now {
+            Some(Reject::Stale)
         } else if msg.round < self.round_now {
             self.late(&msg);
             return Ok(());
@@ -1457,6 +1464,25 @@ mod tests {
         out.extend(rig.gossip(7, 1));
         assert_eq!(view(&out).counters.rejected.get("sender"), Some(&2));
         assert!(rig.core.inbox.is_empty());
+    }
+
+    #[test]
+    fn gossip_far_behind_is_stale_not_late_and_never_touches_the_edge() {
+        let rounds = GOSSIP_LATE_BEHIND + 10;
+        let mut rig = adaptive(3, rounds, 1);
+        let before = rig.core.view.edges[&1];
+        let inbox = rig.core.inbox.clone();
+        // A replay of round 1 (far behind): rejected as stale, off the edge counters.
+        let out = rig.gossip(1, 1);
+        let v = view(&out);
+        assert_eq!(v.counters.rejected.get("stale"), Some(&1));
+        assert_eq!(v.edges[&1], before);
+        // A message for a recent round gone by: late on its edge, not a rejection.
+        let out = rig.gossip(1, rounds - 1);
+        let v = view(&out);
+        assert_eq!(v.edges[&1].late, before.late + 1);
+        assert_eq!(v.counters.rejected.get("stale"), Some(&1));
+        assert_eq!(rig.core.inbox, inbox, "neither message is kept to be mixed");
     }
 
     /// Agent 0 in adaptive mode, rounds 0..=`rounds` done with every neighbour delivering

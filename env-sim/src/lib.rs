@@ -1,6 +1,8 @@
 //! The plant service standing in for the hardware. It serves the run spec, drives the
-//! rounds (DESIGN.md §3) with `marl_core::env::Plant`, sends each agent its private
-//! reward on its own key, and treats a missing action as actuator 0 (counted).
+//! rounds (ARCHITECTURE.md, "The networked round protocol") with
+//! `marl_core::env::Plant`, sends each agent its private reward on its own key, and
+//! applies a live agent's last action when its action is missing (0 for an agent gone;
+//! both counted).
 //!
 //! Round k: publish rewards `r_{k+1}` and `Step k` (`s_k, a_k, m_k, s_{k+1}`); collect
 //! the actions of round k+1 until every live agent answered or the action deadline

@@ -1,5 +1,5 @@
-//! The zenoh configuration shared by every process (ZENOH.md has the measurements
-//! behind each value).
+//! The zenoh configuration shared by every process; the comment at each value says what
+//! was measured here that chose it.
 //!
 //! Precedence: zenoh defaults < `--config FILE` < the settings below < explicit
 //! `listen` / `connect` endpoints. Every process is a **peer** (peers never relay in
@@ -161,18 +161,22 @@ pub fn zenoh_config(opts: &NetOptions) -> Result<zenoh::Config, NetError> {
         None => zenoh::Config::default(),
     };
     set(&mut c, "mode", r#""peer""#)?;
+    transport(&mut c, opts.lease_ms)?;
+    scouting(&mut c, opts.scouting)?;
+    links(&mut c, opts)?;
+    Ok(c)
+}
+
+/// Lease, timeouts, retry and queues: how a link is kept, and what a busy or cut one does.
+fn transport(c: &mut zenoh::Config, lease_ms: u64) -> Result<(), NetError> {
     // One lease everywhere: each side times out on the remote's announced lease.
-    set(
-        &mut c,
-        "transport/link/tx/lease",
-        &opts.lease_ms.to_string(),
-    )?;
-    set(&mut c, "transport/link/tx/keep_alive", "4")?;
+    set(c, "transport/link/tx/lease", &lease_ms.to_string())?;
+    set(c, "transport/link/tx/keep_alive", "4")?;
     // Default 10 s, and connects are serialised: one dead peer would stall the others.
-    set(&mut c, "transport/unicast/open_timeout", "1000")?;
-    set(&mut c, "transport/unicast/accept_timeout", "1000")?;
+    set(c, "transport/unicast/open_timeout", "1000")?;
+    set(c, "transport/unicast/accept_timeout", "1000")?;
     set(
-        &mut c,
+        c,
         "connect/retry",
         "{period_init_ms: 100, period_max_ms: 500, period_increase_factor: 2}",
     )?;
@@ -183,56 +187,62 @@ pub fn zenoh_config(opts: &NetOptions) -> Result<zenoh::Config, NetError> {
     // the machine was busy, costing a full action deadline). 16 batches (the maximum,
     // allocated lazily) and 20 ms keep a busy host lossless; a cut link still drops after
     // 20 ms per message until its lease expires.
-    set(&mut c, "transport/link/tx/queue/size/data", "16")?;
+    set(c, "transport/link/tx/queue/size/data", "16")?;
     set(
-        &mut c,
+        c,
         "transport/link/tx/queue/congestion_control/drop/wait_before_drop",
         "20000",
     )?;
     // Nothing legitimate is near this size; the 1 GiB default invites memory exhaustion.
-    set(&mut c, "transport/link/rx/max_message_size", "1048576")?;
+    set(c, "transport/link/rx/max_message_size", "1048576")
+}
+
+/// Multicast and gossip scouting: on (compose), each pair dialed by one side only; off,
+/// only the explicit endpoints.
+fn scouting(c: &mut zenoh::Config, on: bool) -> Result<(), NetError> {
     set(
-        &mut c,
+        c,
         "scouting/multicast/enabled",
-        if opts.scouting { "true" } else { "false" },
+        if on { "true" } else { "false" },
     )?;
     // Do not hold `open` for scouting: sessions come up at once, neighbours connect
     // in the background, and readiness is tracked with liveliness tokens instead.
-    set(&mut c, "open/return_conditions/connect_scouted", "false")?;
-    if opts.scouting {
+    set(c, "open/return_conditions/connect_scouted", "false")?;
+    if on {
         // Only one side of each pair dials (mutual dialing + a cut stalls unrelated peers).
         set(
-            &mut c,
+            c,
             "scouting/multicast/autoconnect_strategy",
             r#"{peer: {to_router: "always", to_peer: "greater-zid"}}"#,
         )?;
         set(
-            &mut c,
+            c,
             "scouting/gossip/autoconnect_strategy",
             r#"{peer: {to_router: "always", to_peer: "greater-zid"}}"#,
         )?;
     } else {
         // Gossip stays on (zenoh warns without it) but connects to nobody: endpoints are explicit.
-        set(
-            &mut c,
-            "scouting/gossip/autoconnect",
-            "{router: [], peer: []}",
-        )?;
+        set(c, "scouting/gossip/autoconnect", "{router: [], peer: []}")?;
     }
+    Ok(())
+}
+
+/// The endpoints to listen on and dial, each with its lossy-lane companion.
+fn links(c: &mut zenoh::Config, opts: &NetOptions) -> Result<(), NetError> {
     let listen = lane_endpoints(&opts.listen, opts.lossy_lane);
     let connect = lane_endpoints(&opts.connect, opts.lossy_lane);
     if listen.iter().chain(&connect).any(|e| e.starts_with("udp/")) {
         // A TCP and a UDP link to the same peer. zenoh accepts one link per peer by
         // default and refuses the second as "max num of links reached".
-        set(&mut c, "transport/unicast/max_links", "2")?;
+        set(c, "transport/unicast/max_links", "2")?;
     }
     if !listen.is_empty() {
-        set(&mut c, "listen/endpoints", &endpoints(&listen))?;
+        set(c, "listen/endpoints", &endpoints(&listen))?;
     }
     if !connect.is_empty() {
-        set(&mut c, "connect/endpoints", &endpoints(&connect))?;
+        set(c, "connect/endpoints", &endpoints(&connect))?;
     }
-    Ok(c)
+    Ok(())
 }
 
 #[cfg(test)]
