@@ -6,13 +6,17 @@
 //! lock or `await`: the runtime (`lib.rs`) turns zenoh callbacks into events and carries
 //! out the commands, and tests drive the core on simulated time.
 //!
-//! Per round k (ARCHITECTURE.md, "Round protocol"): pair the plant's `Step k` with the
-//! private reward of round k (they arrive in either order); `observe`; send `wt` to each
-//! intended neighbour; wait until every expected neighbour (intended ∩ alive) delivered
-//! round k or the gossip deadline passed; `mix` with what arrived; `act`; publish the
-//! action for round k+1 and telemetry; checkpoint every `checkpoint_every` rounds since
-//! the last checkpoint. The calls on [`Agent`] are the simulator's, in its order
-//! (observe → mix → act), so a fault-free run equals it bit for bit.
+//! Per round k (ARCHITECTURE.md, "The networked round protocol"): pair the plant's
+//! `Step k` with the private reward of round k (they arrive in either order); `observe`;
+//! send `wt` to each intended neighbour; `act` and publish the action for round k+1; wait
+//! until every expected neighbour (intended ∩ alive) delivered round k or its wait passed;
+//! `mix` with what arrived; publish telemetry; checkpoint every `checkpoint_every` rounds
+//! since the last checkpoint. Plant events that come during the wait are handled after it,
+//! so round k+1 learns from the mixed critic. The simulator calls observe → mix → act;
+//! here act comes before mix, which changes no value: `act` reads the policy, the state
+//! and the exploration stream, none of which `mix` touches, so a fault-free run still
+//! equals the simulator bit for bit, and the gossip wait overlaps the plant's round
+//! instead of adding to it.
 
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::sync::Arc;
@@ -162,7 +166,7 @@ pub struct AgentCore {
     /// [`DEFERRED_EVENTS`]).
     deferred: VecDeque<Event>,
     /// The round of the last action sent: gossip is accepted for
-    /// `[round_now, round_now + GOSSIP_AHEAD]`.
+    /// `[open round, round_now + GOSSIP_AHEAD]` (the open round: the one whose wait is open).
     round_now: u64,
     /// Round of the last checkpoint (written or restored).
     last_ckpt_round: Option<u64>,
@@ -261,7 +265,8 @@ impl AgentCore {
             Event::Alive { agent, up } => self.on_alive(now, agent, up, out),
             ev if self.wait.is_some() => {
                 // The round loop is busy with this round's gossip: later rounds wait
-                // their turn, in arrival order.
+                // their turn, in arrival order. (This agent's action for the next round
+                // is already out, so the plant is not held up by the wait.)
                 self.cut_short_by(&ev, now);
                 if self.deferred.len() == DEFERRED_EVENTS {
                     self.deferred.pop_front();
@@ -278,10 +283,13 @@ impl AgentCore {
         }
     }
 
-    /// A step of a later round than the one whose gossip is awaited means the plant
-    /// closed the round this agent's next action is for without it: waiting on would only
-    /// make the agent later still (and its neighbours, which wait for its gossip, later
-    /// with it), so the wait ends now and the agent catches up.
+    /// The plant's next Step arriving during the wait ends the wait for every neighbour
+    /// that has missed before (whose message is more likely lost than slow): waiting on
+    /// would delay this round's mix, and with it the learning of the next round and the
+    /// action the plant waits for, for a message a best-effort link most likely dropped.
+    /// A neighbour with a clean record is still waited for (to its own wait), so a
+    /// fault-free run, where a Step can overtake a slow neighbour's gossip, keeps every
+    /// message.
     fn cut_short_by(&mut self, ev: &Event, now: Duration) {
         let Some(wait) = &mut self.wait else {
             return;
@@ -289,8 +297,10 @@ impl AgentCore {
         if let Event::Plant(PlantMsg::Step { round, .. }) = ev
             && *round > wait.round
         {
-            for (_, until) in &mut wait.intended {
-                *until = (*until).min(now);
+            for (j, until) in &mut wait.intended {
+                if !self.records[*j].clean() {
+                    *until = (*until).min(now);
+                }
             }
         }
     }
@@ -414,6 +424,7 @@ impl AgentCore {
                 obs.round
             ),
         ));
+        self.act(obs.round + 1, out)?;
         self.finish_round(now, obs.round, now, out)
     }
 
@@ -448,6 +459,7 @@ impl AgentCore {
         };
         let round = obs.round;
         let Some(g) = gossip else {
+            self.act(round + 1, out)?;
             return self.finish_round(now, round, now, out);
         };
         let payload = protocol::encode_round(&GossipMsg {
@@ -479,7 +491,10 @@ impl AgentCore {
             intended,
             started: now,
         });
-        Ok(())
+        // The action for the next round depends on this round's actor step and the state
+        // it led to, not on the consensus step: it leaves now, and the gossip wait overlaps
+        // the plant's round instead of adding to it.
+        self.act(round + 1, out)
     }
 
     /// When the gossip phase ends: the latest deadline among the expected neighbours
@@ -543,6 +558,8 @@ impl AgentCore {
         v.disagreement = report.disagreement;
         v.counters.gossip_timeouts += u64::from(timed_out);
         v.counters.gossip_ms_sum += millis(now.saturating_sub(wait.started));
+        // The view's critic (and its probe) as mixed; `act` refreshed it before the mix.
+        self.refresh_learning_view();
         self.finish_round(now, wait.round, wait.started, out)
     }
 
@@ -578,7 +595,7 @@ impl AgentCore {
         timed_out
     }
 
-    /// After round `round`'s learning (and mixing): act for the next round, report,
+    /// After round `round`'s learning and mixing (its next action already sent): report,
     /// checkpoint when due.
     fn finish_round(
         &mut self,
@@ -587,7 +604,6 @@ impl AgentCore {
         started: Duration,
         out: &mut Vec<Command>,
     ) -> Outcome {
-        self.act(round + 1, out)?;
         let took = now.saturating_sub(started).as_secs_f64();
         let v = &self.view;
         out.push(Command::Telemetry(TelemetryMsg {
@@ -648,11 +664,14 @@ impl AgentCore {
     }
 
     fn on_gossip(&mut self, now: Duration, msg: GossipMsg, out: &mut Vec<Command>) -> Outcome {
+        // The oldest round still taking gossip: the one whose wait is open, else the one
+        // acted in last.
+        let open = self.wait.as_ref().map_or(self.round_now, |w| w.round);
         let verdict = if msg.from >= self.n || msg.from == self.me {
             Some(Reject::Sender)
-        } else if msg.round + GOSSIP_LATE_BEHIND < self.round_now {
+        } else if msg.round + GOSSIP_LATE_BEHIND < open {
             Some(Reject::Stale)
-        } else if msg.round < self.round_now {
+        } else if msg.round < open {
             self.late(&msg);
             return Ok(());
         } else if msg.round > self.round_now + GOSSIP_AHEAD {
@@ -1073,8 +1092,12 @@ mod tests {
         assert!(rig.reward(1).iter().all(|c| matches!(c, Command::View(_))));
         let out = rig.step(1);
         assert_eq!(gossip_to(&out), [1, 2]);
-        assert!(actions(&out).is_empty(), "the round waits for its gossip");
-        assert!(rig.core.is_waiting());
+        assert_eq!(
+            actions(&out),
+            [2],
+            "the next action does not wait for the gossip"
+        );
+        assert!(rig.core.is_waiting(), "the mixing does");
         assert_eq!(view(&out).counters.gossip_sent, 2);
     }
 
@@ -1087,11 +1110,14 @@ mod tests {
             Command::Gossip { payload, .. } => payload.len(),
             other => panic!("gossip first, got {other:?}"),
         };
+        assert_eq!(actions(&out), [2]);
         rig.later(5);
-        assert!(actions(&rig.gossip(1, 1)).is_empty());
+        rig.gossip(1, 1);
+        assert!(rig.core.is_waiting());
         rig.later(5);
         let out = rig.gossip(2, 1);
-        assert_eq!(actions(&out), [2]);
+        assert!(!rig.core.is_waiting());
+        assert!(actions(&out).is_empty(), "the action left before the wait");
         let v = view(&out);
         assert_eq!(v.neighbours, [1, 2]);
         assert!(v.missing.is_empty());
@@ -1116,17 +1142,17 @@ mod tests {
         rig.later(7);
         let started = rig.now;
         rig.step(1);
-        rig.reward(1);
+        assert_eq!(actions(&rig.reward(1)), [2]);
         assert_eq!(rig.core.wake_at(), Some(started + DEADLINE));
         rig.later(3);
         rig.gossip(1, 1);
         // An early timer (not how drive calls it, but harmless) changes nothing.
         let mut out = Vec::new();
         rig.core.handle(rig.now, Input::Timer, &mut out);
-        assert!(actions(&out).is_empty());
+        assert!(rig.core.is_waiting());
         let out = rig.fire();
         assert_eq!(rig.now, started + DEADLINE);
-        assert_eq!(actions(&out), [2]);
+        assert!(!rig.core.is_waiting());
         let v = view(&out);
         assert_eq!(v.neighbours, [1]);
         assert_eq!(v.missing, [2]);
@@ -1152,7 +1178,7 @@ mod tests {
         // The loop was busy past the deadline; agent 2's gossip is the next input.
         rig.later(DEADLINE.as_millis() as u64 + 1);
         let out = rig.gossip(2, 1);
-        assert_eq!(actions(&out), [2]);
+        assert!(!rig.core.is_waiting());
         assert_eq!(view(&out).counters.gossip_timeouts, 1);
         assert_eq!(view(&out).missing, [2]);
     }
@@ -1165,7 +1191,7 @@ mod tests {
         rig.gossip(1, 1);
         rig.later(20);
         let out = rig.alive(2, false);
-        assert_eq!(actions(&out), [2]);
+        assert!(!rig.core.is_waiting());
         let v = view(&out);
         assert_eq!(v.missing, [2]);
         assert_eq!(v.peers_alive, [0, 1]);
@@ -1178,17 +1204,18 @@ mod tests {
             [1, 2],
             "gossip still goes to every intended one"
         );
-        assert_eq!(actions(&rig.gossip(1, 2)), [3]);
+        rig.gossip(1, 2);
+        assert!(!rig.core.is_waiting());
     }
 
     #[test]
     fn late_and_future_gossip_is_counted_and_never_mixed() {
         let mut rig = Rig::running(3, 100, 3);
-        // Acted for round 3: [3, 5] is the window.
+        // Round 3 learned and acted for round 4: [3, 6] is the window.
         rig.step(3);
         rig.reward(3);
         let mut out = rig.gossip(1, 2);
-        out.extend(rig.gossip(1, 6));
+        out.extend(rig.gossip(1, 7));
         out.extend(rig.gossip(2, 0));
         let v = view(&out);
         assert_eq!((v.edges[&1].late, v.edges[&2].late), (1, 1));
@@ -1214,13 +1241,13 @@ mod tests {
         // Agent 2's round-1 message was lost; its round 2 is ahead, within the window,
         // and it shows that agent 2 is past round 1: the wait ends without it.
         let out = rig.gossip(2, 2);
-        assert_eq!(actions(&out), [2]);
+        assert!(!rig.core.is_waiting());
         assert_eq!(view(&out).missing, [2]);
         // In round 2, agent 2's message is already here.
         rig.step(2);
         rig.reward(2);
         let out = rig.gossip(1, 2);
-        assert_eq!(actions(&out), [3]);
+        assert!(!rig.core.is_waiting());
         assert_eq!(view(&out).neighbours, [1, 2]);
         assert_eq!(view(&out).mixed_from.get(&2), Some(&1));
     }
@@ -1268,15 +1295,17 @@ mod tests {
     fn plant_events_during_the_gossip_wait_are_handled_after_it_in_order() {
         let mut rig = Rig::running(3, 100, 2);
         rig.step(2);
-        rig.reward(2);
-        // The plant moved on without this agent: its Step 3 ends round 2's wait at once
-        // (mixing without the two silent neighbours) ...
-        let out = rig.step(3);
-        assert_eq!(actions(&out), [3]);
-        assert_eq!(rig.core.view().missing, [1, 2]);
-        // ... and round 3 runs as soon as its reward is here.
-        let out = rig.reward(3);
+        assert_eq!(actions(&rig.reward(2)), [3]);
+        // The plant's round 3 comes while round 2 still waits for its two silent
+        // neighbours: held, so round 3 learns from round 2's mixed critic ...
+        let mut out = rig.step(3);
+        out.extend(rig.reward(3));
+        assert!(gossip_to(&out).is_empty() && rig.core.is_waiting());
+        // ... and run in order once round 2's wait ends without them.
+        let out = rig.fire();
         assert_eq!(gossip_to(&out), [1, 2]);
+        assert_eq!(actions(&out), [4]);
+        assert_eq!(rig.core.view().missing, [1, 2]);
         // The plant restarted: its Prompt waits for round 3's gossip, in order.
         let out = rig.prompt(3);
         assert!(actions(&out).is_empty(), "deferred: {out:?}");
@@ -1284,8 +1313,8 @@ mod tests {
         let out = rig.gossip(2, 3);
         assert_eq!(
             actions(&out),
-            [4, 3],
-            "round 3 ends, then the Prompt asks again"
+            [3],
+            "round 3's wait ends, then the Prompt asks again"
         );
         assert!(rig.core.deferred.is_empty());
     }
@@ -1387,7 +1416,7 @@ mod tests {
         let mut rig = Rig::running(3, 100, 1);
         rig.step(1);
         rig.reward(1);
-        // Rewards of later rounds (a later Step would end the wait instead).
+        // Plant events that come during the wait.
         for r in 0..DEFERRED_EVENTS as u64 + 5 {
             rig.reward(100 + r);
         }
@@ -1507,12 +1536,11 @@ mod tests {
         // Agent 2's round-6 message is lost: with a clean record it gets the clean floor.
         let started = rig.now;
         rig.step(6);
-        rig.reward(6);
+        assert_eq!(actions(&rig.reward(6)), [7]);
         rig.later(1);
         rig.gossip(1, 6);
         assert_eq!(rig.core.wake_at(), Some(started + FLOOR_CLEAN));
         let out = rig.fire();
-        assert_eq!(actions(&out), [7]);
         let v = view(&out);
         assert_eq!(v.missing, [2]);
         assert_eq!(v.edges[&2].missing, 1);
@@ -1530,7 +1558,6 @@ mod tests {
         rig.gossip(1, 7);
         assert_eq!(rig.core.wake_at(), Some(started + tight));
         let out = rig.fire();
-        assert_eq!(actions(&out), [8]);
         assert_eq!(view(&out).missing, [2]);
         // Its round-7 message comes 10 ms after the round began: late, never mixed, and
         // not a sample: the next wait is the same.
@@ -1546,8 +1573,30 @@ mod tests {
         assert_eq!(rig.core.wake_at(), Some(started + tight));
         // Agent 1, clean all along, never waited on: one that delivers ends the round.
         let out = rig.gossip(2, 8);
-        assert_eq!(actions(&out), [9]);
+        assert!(!rig.core.is_waiting());
         assert!(view(&out).missing.is_empty());
+    }
+
+    #[test]
+    fn the_next_step_ends_the_wait_for_a_neighbour_that_missed_not_for_a_clean_one() {
+        let mut rig = adaptive(3, 5, 1);
+        // Agent 2 misses round 6: its record is no longer clean.
+        rig.step(6);
+        rig.reward(6);
+        rig.gossip(1, 6);
+        rig.fire();
+        // Round 7: neither neighbour has delivered when the plant's Step 8 comes.
+        rig.step(7);
+        assert_eq!(actions(&rig.reward(7)), [8]);
+        rig.step(8);
+        assert!(rig.core.is_waiting(), "agent 1, clean, is still waited for");
+        let out = rig.gossip(1, 7);
+        assert!(!rig.core.is_waiting());
+        assert_eq!(
+            view(&out).missing,
+            [2],
+            "agent 2's wait ended with the Step"
+        );
     }
 
     #[test]
@@ -1604,9 +1653,12 @@ mod tests {
         // Round 3's step came late, after round 4's (the plant moved on without us).
         rig.step(4);
         assert_eq!(actions(&rig.reward(4)), [5]);
-        // Round 3's step and reward come after it: for a round gone by, dropped.
+        // Round 3's step and reward come after it (held while round 4 waits for its
+        // gossip): for a round gone by, dropped.
         let mut out = rig.step(3);
         out.extend(rig.reward(3));
+        out.extend(rig.gossip(1, 4));
+        out.extend(rig.gossip(2, 4));
         assert!(actions(&out).is_empty());
         assert_eq!(view(&out).counters.rejected.get("stale"), Some(&2));
         assert!(rig.core.steps.is_empty() && rig.core.rewards.is_empty());
