@@ -2,21 +2,28 @@
 # Brings the compose deployment up: builds netmarl:local (deploy/build-image.sh),
 # writes the compose file for N agents (default 8) and a dashboard token, starts the
 # stack and waits until the dashboard reports every agent alive and the run advancing.
-# Usage: deploy/up.sh [N] [--secure] [--period-ms P]   (deploy/down.sh [N] [--secure]
-# removes it, volumes included). --period-ms P: the plant ticks every P ms (clock mode). --secure: a fresh key set (netmarl keys) in generated/keys, QUIC endpoints,
-# every service on its role's config (mutual TLS, user/password, default-deny ACL).
+# Usage: deploy/up.sh [N] [--secure] [--period-ms P] [--lossy-lane on|off]
+# (deploy/down.sh [N] [--secure] removes it, volumes included).
+# --period-ms P: the plant ticks every P ms (clock mode). --lossy-lane: every role's
+# `--lossy-lane` (default: the binary's, off). --secure: a fresh key set (netmarl keys) in
+# generated/keys, QUIC endpoints, every service on its role's config (mutual TLS,
+# user/password, default-deny ACL).
 set -euo pipefail
 cd "$(dirname "$0")"
 N=8
 SECURE=0
 PERIOD=0
-USAGE="usage: deploy/up.sh [N] [--secure] [--period-ms P]"
+LANE=""
+USAGE="usage: deploy/up.sh [N] [--secure] [--period-ms P] [--lossy-lane on|off]"
 while [ $# -gt 0 ]; do
   case "$1" in
     --secure) SECURE=1 ;;
     --period-ms)
       [ $# -ge 2 ] && [ -n "$2" ] && [ -z "${2//[0-9]/}" ] || { echo "$USAGE" >&2; exit 2; }
       PERIOD="$2"; shift ;;
+    --lossy-lane)
+      [ $# -ge 2 ] && { [ "$2" = on ] || [ "$2" = off ]; } || { echo "$USAGE" >&2; exit 2; }
+      LANE="$2"; shift ;;
     ''|*[!0-9]*) echo "$USAGE" >&2; exit 2 ;;
     *) N="$1" ;;
   esac
@@ -29,15 +36,17 @@ command -v docker-compose >/dev/null || { echo "error: docker-compose not found 
 ./build-image.sh
 mkdir -p generated
 FILE="generated/docker-compose.n$N.yml"
+LANE_ARGS=()
+[ -n "$LANE" ] && LANE_ARGS=(--lossy-lane "$LANE")
 if [ "$SECURE" = 1 ]; then
   FILE="generated/docker-compose.secure.n$N.yml"
-  ./compose.py --n "$N" --port "$PORT" --secure --out "$FILE"
+  ./compose.py --n "$N" --port "$PORT" --secure "${LANE_ARGS[@]}" --out "$FILE"
   # Fresh credentials for every deployment; the CA key is never written.
   ../target/release/netmarl keys --agents "$N" \
     --out generated/keys --mount /keys --force
-elif [ "$PERIOD" != 0 ]; then
-  FILE="generated/docker-compose.clock$PERIOD.n$N.yml"
-  ./compose.py --n "$N" --port "$PORT" --period-ms "$PERIOD" --out "$FILE"
+elif [ "$PERIOD" != 0 ] || [ -n "$LANE" ]; then
+  FILE="generated/docker-compose.clock$PERIOD.lane${LANE:-default}.n$N.yml"
+  ./compose.py --n "$N" --port "$PORT" --period-ms "$PERIOD" "${LANE_ARGS[@]}" --out "$FILE"
 else
   case "$N" in
     8) FILE=docker-compose.yml ;;

@@ -36,7 +36,7 @@ pub struct NetArgs {
     /// Per-round messages on a best-effort companion link (a `udp/` one beside each
     /// `tcp/H:P` endpoint, same port; QUIC datagrams on `quic/`); `off`: every message
     /// on the reliable link.
-    #[arg(long, value_enum, default_value_t = Lane::On, env = "NETMARL_LOSSY_LANE")]
+    #[arg(long, value_enum, default_value_t = Lane::Off, env = "NETMARL_LOSSY_LANE")]
     lossy_lane: Lane,
 }
 

@@ -62,7 +62,7 @@ pub struct BenchNetArgs {
     /// The lossy lane of every networked run (`--lossy-lane`), each value a run of its
     /// own, back to back per N: `on,off` measures them side by side. The shared session
     /// delivers in-process and runs once whatever this says.
-    #[arg(long, value_enum, value_delimiter = ',', default_value = "on")]
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "off")]
     lanes: Vec<Lane>,
 }
 

@@ -47,7 +47,7 @@ struct ClusterSpec {
     /// A key directory (`netmarl keys`, run `t`): QUIC endpoints and every process on its
     /// role's config (mutual TLS, user/password, default-deny ACL).
     keys: Option<PathBuf>,
-    /// `--lossy-lane` of every process (on by default, as the binary's).
+    /// `--lossy-lane` of every process (off by default, as the binary's).
     lossy_lane: bool,
     /// `--deadlines` of the run. Fixed unless a test is about adaptive waits: the bit-for-bit
     /// comparisons need every message of a round kept, and on a loaded 2-core CI host a
@@ -70,7 +70,7 @@ impl Default for ClusterSpec {
             first_address: 10,
             lease_ms: 1000,
             keys: None,
-            lossy_lane: true,
+            lossy_lane: false,
             deadlines: "fixed",
         }
     }

@@ -157,9 +157,12 @@ pub struct AgentCore {
     steps: BTreeMap<u64, (Observation, bool)>,
     /// Rewards awaiting their observation, by round (at most [`PENDING_ROUNDS`]).
     rewards: BTreeMap<u64, f64>,
-    /// The newest accepted gossip per neighbour (at most one per agent of the run), with
-    /// when it arrived.
-    inbox: BTreeMap<usize, (GossipMsg, Duration)>,
+    /// Accepted gossip by (neighbour, round), with when it arrived: the round whose wait
+    /// is open and the ones ahead of it (a neighbour can be a round ahead: with the action
+    /// sent before the wait, its next round's gossip can come before this round's wait
+    /// ends, and must not replace the message this round mixes). Rounds up to a closed
+    /// round are dropped when it closes; at most `n × (GOSSIP_AHEAD + 2)` entries.
+    inbox: BTreeMap<(usize, u64), (GossipMsg, Duration)>,
     /// The gossip phase in progress, if any.
     wait: Option<GossipWait>,
     /// Plant and reward events that arrived during the gossip phase (at most
@@ -505,7 +508,11 @@ impl AgentCore {
             .iter()
             .filter(|(j, _)| {
                 self.alive.contains(j)
-                    && self.inbox.get(j).is_none_or(|(m, _)| m.round < wait.round)
+                    && self
+                        .inbox
+                        .range((*j, wait.round)..=(*j, u64::MAX))
+                        .next()
+                        .is_none()
             })
             .map(|&(_, until)| until)
             .max()
@@ -518,8 +525,7 @@ impl AgentCore {
         let heard: Vec<&GossipMsg> = wait
             .intended
             .iter()
-            .filter_map(|(j, _)| self.inbox.get(j))
-            .filter(|(m, _)| m.round == wait.round)
+            .filter_map(|(j, _)| self.inbox.get(&(*j, wait.round)))
             .map(|(m, _)| m)
             .collect();
         let vectors: Vec<DVector<f64>> = heard
@@ -541,6 +547,7 @@ impl AgentCore {
             .mix(&received)
             .expect("a pending update exists after learning");
         let timed_out = self.record_edges(&wait);
+        self.inbox.retain(|(_, r), _| *r > wait.round);
         let v = &mut self.view;
         v.degree = wait.intended.len();
         v.neighbours = report
@@ -570,8 +577,7 @@ impl AgentCore {
         for &(j, _) in &wait.intended {
             let arrived = self
                 .inbox
-                .get(&j)
-                .filter(|(m, _)| m.round == wait.round)
+                .get(&(j, wait.round))
                 .map(|(_, at)| at.saturating_sub(wait.started));
             let edge = self.view.edges.entry(j).or_default();
             match arrived {
@@ -684,14 +690,14 @@ impl AgentCore {
             self.reject(r, &msg, out);
             return Ok(());
         }
-        // Keep the newest round per neighbour (never a FIFO that could block).
-        if self
-            .inbox
-            .get(&msg.from)
-            .is_none_or(|(old, _)| old.round <= msg.round)
-        {
-            self.inbox.insert(msg.from, (msg, now));
+        // One message per neighbour and round (a duplicate keeps the first arrival);
+        // bounded by the window, and pruned of closed rounds if a wait never closed them.
+        if self.inbox.len() >= self.n * (GOSSIP_AHEAD as usize + 2) {
+            self.inbox.retain(|(_, r), _| *r >= open);
         }
+        self.inbox
+            .entry((msg.from, msg.round))
+            .or_insert((msg, now));
         self.view.counters.gossip_received += 1;
         self.progress(now, out)
     }
@@ -1206,6 +1212,26 @@ mod tests {
         );
         rig.gossip(1, 2);
         assert!(!rig.core.is_waiting());
+    }
+
+    #[test]
+    fn a_neighbours_next_round_does_not_replace_the_message_this_round_mixes() {
+        let mut rig = Rig::running(3, 100, 1);
+        rig.step(1);
+        rig.reward(1);
+        // Agent 1 delivers round 1, then (a round ahead) round 2, before agent 2's round 1.
+        rig.gossip(1, 1);
+        rig.gossip(1, 2);
+        let out = rig.gossip(2, 1);
+        assert!(!rig.core.is_waiting());
+        assert_eq!(view(&out).neighbours, [1, 2], "round 1 mixed both");
+        // Round 2 finds agent 1's message already here.
+        rig.step(2);
+        rig.reward(2);
+        let out = rig.gossip(2, 2);
+        assert!(!rig.core.is_waiting());
+        assert_eq!(view(&out).neighbours, [1, 2]);
+        assert!(rig.core.inbox.is_empty(), "closed rounds are dropped");
     }
 
     #[test]

@@ -5,13 +5,15 @@
 //! `listen` / `connect` endpoints. Every process is a **peer** (peers never relay in
 //! zenoh 1.10, so "who I heard from" is "who I have a direct session with").
 //!
-//! **The lossy lane** ([`NetOptions::lossy_lane`], on by default): every session to a
-//! peer also gets a best-effort link, and the per-round publishers (declared best-effort
-//! by the daemons) ride it, while declarations, liveliness, queries and the plant's
-//! `Prompt` stay on the reliable link (zenoh picks a link by each message's reliability).
-//! A lost per-round message is then a missing message, which the round's deadlines
-//! already cover, instead of a TCP retransmission that holds every later message of the
-//! link back. [`lane_endpoints`] derives the companions, so users configure nothing:
+//! **The lossy lane** ([`NetOptions::lossy_lane`], off by default: zenoh 1.10's UDP
+//! listener can stop reading for good after a process stall; ARCHITECTURE.md, "What
+//! rides which link"): every session to a peer also gets a best-effort link, and the
+//! per-round publishers (declared best-effort by the daemons) ride it, while
+//! declarations, liveliness, queries and the plant's `Prompt` stay on the reliable link
+//! (zenoh picks a link by each message's reliability). A lost per-round message is then a
+//! missing message, which the round's deadlines already cover, instead of a TCP
+//! retransmission that holds later messages of the link back. [`lane_endpoints`] derives
+//! the companions, so users configure nothing:
 //!
 //! | endpoint | with the lane |
 //! |---|---|
@@ -50,7 +52,7 @@ impl Default for NetOptions {
             scouting: false,
             config_file: None,
             lease_ms: 1000,
-            lossy_lane: true,
+            lossy_lane: false,
         }
     }
 }
@@ -326,6 +328,7 @@ mod tests {
         };
         let on = NetOptions {
             listen: vec!["tcp/127.0.0.1:7447".into()],
+            lossy_lane: true,
             ..NetOptions::default()
         };
         assert_eq!(max_links(&on), "2");
@@ -339,6 +342,7 @@ mod tests {
         assert_eq!(max_links(&off), "1");
         let quic = NetOptions {
             connect: vec!["quic/127.0.0.1:7447".into()],
+            lossy_lane: true,
             ..NetOptions::default()
         };
         assert_eq!(max_links(&quic), "1");

@@ -157,6 +157,7 @@ mod tests {
         let endpoint = format!("tcp/127.0.0.1:{port}");
         let net = NetOptions {
             listen: vec![endpoint],
+            lossy_lane: true,
             ..NetOptions::default()
         };
         let rt = tokio::runtime::Builder::new_current_thread()

@@ -51,7 +51,7 @@ impl Layout {
             plant_http: addr(http as usize),
             agent_http: (0..n).map(|i| addr(http as usize + 1 + i)).collect(),
             keys: None,
-            lossy_lane: true,
+            lossy_lane: false,
         })
     }
 
@@ -66,7 +66,7 @@ impl Layout {
             plant_http: any,
             agent_http: vec![any; n],
             keys: None,
-            lossy_lane: true,
+            lossy_lane: false,
         }
     }
 

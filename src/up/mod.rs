@@ -68,7 +68,7 @@ pub struct UpArgs {
     secure: bool,
     /// Per-round messages of every role on a best-effort companion link (UDP beside TCP
     /// on the same port number, QUIC datagrams when secure); `off`: reliable links only.
-    #[arg(long, value_enum, default_value_t = Lane::On, env = "NETMARL_LOSSY_LANE")]
+    #[arg(long, value_enum, default_value_t = Lane::Off, env = "NETMARL_LOSSY_LANE")]
     lossy_lane: Lane,
 }
 

@@ -229,7 +229,14 @@ mod tests {
 
     #[test]
     fn the_lossy_lane_adds_each_zenoh_ports_udp_twin() {
-        let l = Layout::loopback(3, 30000, 31000).unwrap();
+        let off = Layout::loopback(3, 30000, 31000).unwrap();
+        let plain = ports(&off, plan(false, None));
+        assert_eq!(
+            plain.iter().filter(|u| u.flag == "--base-port").count(),
+            4,
+            "off by default: one TCP port per role"
+        );
+        let l = Layout::loopback(3, 30000, 31000).unwrap().lossy_lane(true);
         let zenoh = ports(&l, plan(false, None));
         let zenoh: Vec<_> = zenoh.iter().filter(|u| u.flag == "--base-port").collect();
         assert_eq!(zenoh.len(), 8);
@@ -239,6 +246,7 @@ mod tests {
         // QUIC carries its lane in the same socket; the shared session's port 0 has none.
         let secure = Layout::loopback(3, 30000, 31000)
             .unwrap()
+            .lossy_lane(true)
             .secure(std::path::PathBuf::from("/k"));
         let q = ports(&secure, plan(false, None));
         assert_eq!(q.iter().filter(|u| u.flag == "--base-port").count(), 4);
@@ -250,7 +258,7 @@ mod tests {
     fn a_taken_udp_twin_is_refused_by_name() {
         let held = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
         let port = held.local_addr().unwrap().port();
-        let l = Layout::loopback(1, port, 1).unwrap();
+        let l = Layout::loopback(1, port, 1).unwrap().lossy_lane(true);
         let mut uses = ports(&l, plan(false, None));
         uses.truncate(2);
         let err = check_ports(&uses).unwrap_err().to_string();
