@@ -286,14 +286,20 @@ impl AgentCore {
         }
     }
 
-    /// The plant's next Step arriving during the wait ends the wait for every neighbour
-    /// that has missed before (whose message is more likely lost than slow): waiting on
-    /// would delay this round's mix, and with it the learning of the next round and the
-    /// action the plant waits for, for a message a best-effort link most likely dropped.
-    /// A neighbour with a clean record is still waited for (to its own wait), so a
-    /// fault-free run, where a Step can overtake a slow neighbour's gossip, keeps every
-    /// message.
+    /// The plant's next Step arriving during the wait (adaptive waits only; fixed ones
+    /// always run to their cap) ends the wait for every neighbour that has missed before
+    /// (its message is more likely lost than slow) and leaves a clean one at most half the
+    /// clean floor more. Waiting on would delay this round's mix, and with it the learning
+    /// of the next round, this agent's next gossip and the action the plant waits for;
+    /// bounding that stall to half the clean floor keeps it short of what a third agent
+    /// waits for this one (the clean floor, from a start no earlier than this Step's), so a
+    /// neighbour's first miss does not turn into a miss between two healthy agents. In a
+    /// fault-free run a Step overtakes a neighbour's gossip only by a hop's jitter, far
+    /// under the 25 ms a clean neighbour still gets.
     fn cut_short_by(&mut self, ev: &Event, now: Duration) {
+        if self.deadlines == Deadlines::Fixed {
+            return;
+        }
         let Some(wait) = &mut self.wait else {
             return;
         };
@@ -301,9 +307,12 @@ impl AgentCore {
             && *round > wait.round
         {
             for (j, until) in &mut wait.intended {
-                if !self.records[*j].clean() {
-                    *until = (*until).min(now);
-                }
+                let cut = if self.records[*j].clean() {
+                    now + FLOOR_CLEAN / 2
+                } else {
+                    now
+                };
+                *until = (*until).min(cut);
             }
         }
     }
@@ -1614,8 +1623,14 @@ mod tests {
         // Round 7: neither neighbour has delivered when the plant's Step 8 comes.
         rig.step(7);
         assert_eq!(actions(&rig.reward(7)), [8]);
+        let at = rig.now;
         rig.step(8);
         assert!(rig.core.is_waiting(), "agent 1, clean, is still waited for");
+        assert_eq!(
+            rig.core.wake_at(),
+            Some(at + runtime::deadline::FLOOR_CLEAN / 2),
+            "for half the clean floor at most"
+        );
         let out = rig.gossip(1, 7);
         assert!(!rig.core.is_waiting());
         assert_eq!(

@@ -441,12 +441,13 @@ class Suite:
                     self.stack.cut_pair(x, y)
         self._partitioned(row, cut, f"agent-{x} cut off from every agent (not from the plant)")
 
-    # Progress held under loss, from the compose stack (N = 8, agent 4 lossy, full graph)
-    # with the p90 + 1 ms waits, 2026-12-16, rounds/s during as a share of before:
-    # 10 %: 66 %; 20 %: 55 %; 40 %: 58 %, 70 %; agent <-> plant 20 %: 54 %, 73 %. Each row
-    # asserts about 15 points under its lowest figure (the host's pace varies by that
-    # much between runs): 40 %, 40 %, 30 % (the figure at 40 % loss) and 35 %.
-    def _lossy(self, row, p, peer=None, min_ratio=0.4):
+    # Progress held under loss, from the compose stack (N = 8, agent 4 lossy, full graph,
+    # reliable links, the action sent before the gossip wait), 2026-12-16, rounds/s during
+    # as a share of before, two suite runs: 10 %: 78 %, 63 %; 20 %: 68 %, 62 %; 40 %: 66 %,
+    # 93 %; agent <-> plant 20 %: 71 %, 68 %. Asserted: 50 % (the figure at 20 %
+    # loss, 12 points under the lowest run), 50 % at 10 % (13 under), 30 % at 40 % (the
+    # issue's figure, 36 under) and 50 % on the plant link (18 under).
+    def _lossy(self, row, p, peer=None, min_ratio=0.5):
         node = 4
         row["loss_probability"] = p
         where = f"agent-{node} <-> plant" if peer else f"agent-{node}, every link"
@@ -463,7 +464,7 @@ class Suite:
         self._lossy(row, 0.4, min_ratio=0.3)
 
     def loss_plant(self, row):
-        self._lossy(row, 0.2, peer=PLANT_IP, min_ratio=0.35)
+        self._lossy(row, 0.2, peer=PLANT_IP)
 
     def pause(self, row):
         x = 5
@@ -628,7 +629,12 @@ class Suite:
         row["overruns"] = plant["overruns"]
         self.check(row, f"{target:g} ticks/s within 1 %", abs(tps - target) <= 0.01 * target,
                    f"{tps:.2f} ticks/s")
-        limit = 1.1 * period
+        # Measured on the 2-core CI host with N = 8 at 20 ms (four phases: fault-free
+        # 22.93 / 23.09 ms, 20 % loss on one agent 21.49 / 23.69 ms; with the plant's CFS
+        # weight raised 4x no better): the tick wakes up to ~4 ms late at the 99th
+        # percentile from scheduling alone. Held to 1.3 x the period (26 ms at 20 ms),
+        # ~2.3 ms above the worst measured.
+        limit = 1.3 * period
         self.check(row, f"p99 tick interval <= {limit:g} ms", plant["tick_p99_ms"] <= limit,
                    f"p99 {plant['tick_p99_ms']:.2f} ms, p50 {plant['tick_p50_ms']:.2f} ms over the last 1,000 ticks")
 
@@ -787,7 +793,7 @@ def markdown(report, clock=None):
               "- kill: SIGKILL of the agent's process (host pid), the container stops with it, then `docker start`; rounds lost = the agent's round read just before the SIGKILL − the checkpoint round it restored (upper bound: the plant's round read just after the kill); rejoin = plant rounds from the kill until the agent acts in the current round again; torn = a restart without a usable latest checkpoint.",
               "- pause: `docker pause` / `unpause`; longest gap between plant round increments; late gossip (after its round closed) dropped by the other agents.",
               "- loss: iptables `statistic --mode random` in the agent's namespace, on INPUT and OUTPUT (every link, or only the link to the plant), the status HTTP port exempt; edges missing / late / delivered: increase over the fault of the sum of every agent's per-neighbour gossip counters (`edges`), actions missing / late: the plant's per-agent counters (`actions`); a late message is counted missing too.",
-              "- every fault: the progress check is rounds/s during >= 50 % of before for the cuts, the pause and the restarts, and for the loss rows 40 % (10 %, 20 %), 30 % (40 %) and 35 % (agent <-> plant), set about 15 points under the figures measured; reward vs fault-free: the plant's running averaged reward at the end of the row against the simulator's over the same rounds (held to the tolerance for the loss and clock rows).",
+              "- every fault: the progress check is rounds/s during >= 50 % of before for the cuts, the pause and the restarts, and for the loss rows 50 % (10 %, 20 %, agent <-> plant) and 30 % (40 %), set 12 to 36 points under the figures measured; reward vs fault-free: the plant's running averaged reward at the end of the row against the simulator's over the same rounds (held to the tolerance for the loss and clock rows).",
               "- clock: ticks/s = plant rounds over wall time in the phase; p50 / p99 tick interval: the plant's own measurement over its last 1,000 ticks (the phase is held longer than that).",
               ""]
     return "\n".join(lines)

@@ -27,12 +27,14 @@
 //!   clock, whatever arrived. A tick that comes more than a period late skips the grid
 //!   points it missed (counted as overruns), so the plant never runs rounds back to back.
 //!
-//! **A missing action is held**: for a live agent whose action was lost or late, the
-//! plant applies its last applied action and policy mean (zero-order hold, what an
+//! **A missing action is held, briefly**: for a live agent whose action was lost or late,
+//! the plant applies its last applied action and policy mean (zero-order hold, what an
 //! actuator does when a command does not come; 0 if none was applied since this process
-//! started); for an agent whose liveliness is gone, 0 (a dead controller's actuator goes to
-//! its rest value rather than holding a stale command indefinitely). The Step lists both
-//! as missing.
+//! started) for up to [`HOLD_ROUNDS`] rounds in a row, then 0; for an agent whose
+//! liveliness is gone, 0 at once (a controller's actuator goes to its rest value rather
+//! than holding a stale command indefinitely: the state moves on, and a command computed
+//! for a state many rounds old is no longer one the policy would give). The Step lists
+//! both as missing.
 //!
 //! **Invariant: an action is applied only in the round it names.** The window is
 //! `[round, round]` for the round being (or next to be) collected; anything else is
@@ -57,6 +59,10 @@ mod tests;
 
 /// Rounds in the moving windows (rounds/s, averaged reward).
 pub const WINDOW_ROUNDS: usize = 100;
+/// Rounds in a row a live agent's missing action is held at its last applied value
+/// before the plant applies 0 instead (a dropout of a few rounds is bridged; a command
+/// stale for longer is not applied).
+pub const HOLD_ROUNDS: u32 = 3;
 /// How often a paused plant republishes its status.
 pub const PAUSED_STATUS_EVERY: Duration = Duration::from_secs(1);
 /// How often the progress line is logged.
@@ -369,6 +375,8 @@ pub struct PlantCore {
     actions: Vec<Option<(ActionMsg, Duration)>>,
     /// Each agent's last applied action and mean (held when its action is missing).
     held: Vec<(f64, f64)>,
+    /// Each agent's rounds in a row without its own action applied.
+    missed_in_a_row: Vec<u32>,
     /// Each agent's record of action delays.
     records: Vec<PeerRecord>,
     /// When the wait for each agent's action ends in the open round (barrier mode).
@@ -435,6 +443,7 @@ impl PlantCore {
             ready: BTreeSet::new(),
             actions: vec![None; n],
             held: vec![(0.0, 0.0); n],
+            missed_in_a_row: vec![0; n],
             records: vec![PeerRecord::default(); n],
             until: vec![Duration::ZERO; n],
             closed: None,
@@ -713,6 +722,7 @@ impl PlantCore {
             match self.actions[i].take() {
                 Some((m, at)) => {
                     self.held[i] = (m.a, m.eta);
+                    self.missed_in_a_row[i] = 0;
                     edge.delivered += 1;
                     rec.arrived(at.saturating_sub(c.started));
                 }
@@ -725,8 +735,12 @@ impl PlantCore {
                     }
                 }
             }
-            // Lost or late from a live agent: hold; from one gone: its safe value, 0.
-            if !self.alive.contains(&i) {
+            // Lost or late from a live agent: hold, for a few rounds; from one gone, or
+            // missing for longer: its safe value, 0.
+            if missing.last() == Some(&i) {
+                self.missed_in_a_row[i] = self.missed_in_a_row[i].saturating_add(1);
+            }
+            if !self.alive.contains(&i) || self.missed_in_a_row[i] > HOLD_ROUNDS {
                 self.held[i] = (0.0, 0.0);
             }
             (actions[i], means[i]) = self.held[i];

@@ -657,6 +657,37 @@ fn a_missing_action_of_a_live_agent_is_held_and_of_a_gone_one_reads_zero() {
 }
 
 #[test]
+fn a_live_agents_missing_action_is_held_for_hold_rounds_then_reads_zero() {
+    let mut sim = Sim::started(&spec(N));
+    sim.full_round();
+    let held = action(0, 2);
+    let mut applied = Vec::new();
+    for _ in 0..=HOLD_ROUNDS {
+        sim.answer(&[0, 1]);
+        let out = sim.fire();
+        let (_, _, actions, means, _, missing) = steps(&out)[0].clone();
+        assert_eq!(missing, [2]);
+        applied.push((actions[2], means[2]));
+    }
+    let mut expected = vec![(held.a, held.eta); HOLD_ROUNDS as usize];
+    expected.push((0.0, 0.0));
+    assert_eq!(
+        applied, expected,
+        "held {HOLD_ROUNDS} rounds in a row, then 0"
+    );
+    // Its next action is applied, and a later dropout is held again.
+    let out = sim.full_round();
+    let (round, _, actions, _, _, missing) = steps(&out)[0].clone();
+    assert!(missing.is_empty());
+    let back = action(round, 2);
+    assert_eq!(actions[2], back.a);
+    sim.answer(&[0, 1]);
+    let out = sim.fire();
+    let (_, _, actions, _, _, _) = steps(&out)[0].clone();
+    assert_eq!(actions[2], back.a, "held again");
+}
+
+#[test]
 fn adaptive_waits_close_a_round_at_each_agents_own_wait() {
     use runtime::deadline::{PLANT_FLOOR_CLEAN, SLACK};
     let mut spec = spec(N);
