@@ -418,16 +418,7 @@ impl Agent {
     /// Without a pending local update (round 0) there is nothing to mix: `Ok(None)`.
     pub fn mix(&mut self, received: &[Received<'_>]) -> Option<MixReport> {
         let pending = self.pending.take()?;
-        let mut used: Vec<Received<'_>> = Vec::with_capacity(pending.intended.len());
-        let mut ignored = 0;
-        for r in received {
-            let ok = r.round == pending.round
-                && r.wt.len() == self.model.k
-                && pending.intended.binary_search(&r.id).is_ok()
-                && !used.iter().any(|u| u.id == r.id);
-            if ok { used.push(*r) } else { ignored += 1 }
-        }
-        used.sort_unstable_by_key(|r| r.id);
+        let (used, ignored) = self.usable(&pending, received);
         let heard: Vec<Heard> = used
             .iter()
             .map(|r| Heard {
@@ -443,17 +434,7 @@ impl Agent {
             .collect();
         let row = consensus::weights(self.model.cfg.weights, self.id, pending.degree, &heard);
         let me = self.id;
-        // Clipped copies only of the vectors over the cap (none in a normal run).
-        let clipped: Vec<(usize, DVector<f64>)> = match self.model.cfg.clip_norm {
-            Some(c) => used
-                .iter()
-                .filter_map(|r| {
-                    let norm = r.wt.norm();
-                    (norm > c).then(|| (r.id, r.wt * (c / norm)))
-                })
-                .collect(),
-            None => Vec::new(),
-        };
+        let clipped = self.clipped_copies(&used);
         fn pick<'x>(clipped: &'x [(usize, DVector<f64>)], r: &Received<'x>) -> &'x DVector<f64> {
             clipped
                 .iter()
@@ -496,6 +477,40 @@ impl Agent {
                 clipped.len()
             },
         })
+    }
+
+    /// The received vectors `pending`'s round may mix (its round, the critic's dimension,
+    /// an intended neighbour, one per sender), in id order, and how many were ignored.
+    fn usable<'r>(
+        &self,
+        pending: &Pending,
+        received: &[Received<'r>],
+    ) -> (Vec<Received<'r>>, usize) {
+        let mut used: Vec<Received<'r>> = Vec::with_capacity(pending.intended.len());
+        let mut ignored = 0;
+        for r in received {
+            let ok = r.round == pending.round
+                && r.wt.len() == self.model.k
+                && pending.intended.binary_search(&r.id).is_ok()
+                && !used.iter().any(|u| u.id == r.id);
+            if ok { used.push(*r) } else { ignored += 1 }
+        }
+        used.sort_unstable_by_key(|r| r.id);
+        (used, ignored)
+    }
+
+    /// Clipped copies of the used vectors over the norm cap, by sender (none in a normal
+    /// run, and none without a cap).
+    fn clipped_copies(&self, used: &[Received<'_>]) -> Vec<(usize, DVector<f64>)> {
+        let Some(c) = self.model.cfg.clip_norm else {
+            return Vec::new();
+        };
+        used.iter()
+            .filter_map(|r| {
+                let norm = r.wt.norm();
+                (norm > c).then(|| (r.id, r.wt * (c / norm)))
+            })
+            .collect()
     }
 
     /// Whether a local update awaits consensus this round.
