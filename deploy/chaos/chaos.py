@@ -635,12 +635,12 @@ class Suite:
         row["overruns"] = plant["overruns"]
         self.check(row, f"{target:g} ticks/s within 1 %", abs(tps - target) <= 0.01 * target,
                    f"{tps:.2f} ticks/s")
-        # Measured on the 2-core CI host with N = 8 at 20 ms (four phases: fault-free
-        # 22.93 / 23.09 ms, 20 % loss on one agent 21.49 / 23.69 ms; with the plant's CFS
-        # weight raised 4x no better): the tick wakes up to ~4 ms late at the 99th
-        # percentile from scheduling alone. Held to 1.3 x the period (26 ms at 20 ms),
-        # ~2.3 ms above the worst measured.
-        limit = 1.3 * period
+        # The bound: p99 <= 1.1 x the period (22 ms at 20 ms). Measured on the
+        # 2-core CI host with N = 8 at 20 ms since the plant wakes at its ticks on the OS
+        # timer (runtime::Clock::precise), three runs: fault-free 20.72 / 21.13 / 21.32 ms,
+        # 20 % loss on one agent 21.03 / 20.78 / 20.75 ms; the worst is 0.68 ms inside it.
+        # (On tokio's millisecond timer, before: 22.2-23.7 ms.)
+        limit = 1.1 * period
         self.check(row, f"p99 tick interval <= {limit:g} ms", plant["tick_p99_ms"] <= limit,
                    f"p99 {plant['tick_p99_ms']:.2f} ms, p50 {plant['tick_p50_ms']:.2f} ms over the last 1,000 ticks")
 

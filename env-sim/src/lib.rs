@@ -188,7 +188,13 @@ async fn drive(
     rx: &mut runtime::events::EventReceiver<Event>,
     shutdown: impl Future<Output = ()>,
 ) -> Result<(), RuntimeError> {
-    let clock = Clock::new();
+    // A plant on a clock wakes at its ticks to the OS timer's precision, not tokio's
+    // millisecond (runtime::PRECISE_LEAD); barrier rounds close on events.
+    let clock = if core.view().period_ms > 0 {
+        Clock::precise()
+    } else {
+        Clock::new()
+    };
     let mut out = Vec::new();
     core.handle(clock.now(), Input::Event(Event::Start), &mut out);
     let ended = match execute(exec, &mut out) {

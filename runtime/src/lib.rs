@@ -31,5 +31,5 @@ pub mod http;
 pub mod metrics;
 pub mod session;
 
-pub use drive::{Clock, Core, Ended, Executor, Flow, Input, drive};
+pub use drive::{Clock, Core, Ended, Executor, Flow, Input, PRECISE_LEAD, drive};
 pub use error::{RuntimeError, ZenohResult};
