@@ -199,6 +199,53 @@ fn dialers(role: Role, n: usize) -> Vec<Role> {
 /// Writes a fresh key set for one run (see the module docs). Returns the manifest.
 pub fn generate(opts: &KeyOptions) -> Result<Manifest, SecureError> {
     let keys = Keys::new(&opts.run).map_err(|e| SecureError::Invalid(e.to_string()))?;
+    check(opts)?;
+    let manifest_path = opts.out.join(MANIFEST_FILE);
+    if manifest_path.exists() {
+        // --force (`check` refused without it): the previous set goes entirely, so a
+        // smaller N leaves no old roles behind.
+        remove_previous(&opts.out)?;
+    }
+    std::fs::create_dir_all(&opts.out).map_err(io(&opts.out))?;
+    let mount = match &opts.mount {
+        Some(m) => m.clone(),
+        None => std::fs::canonicalize(&opts.out).map_err(io(&opts.out))?,
+    };
+    let validity = Validity::days(opts.valid_days);
+    let (ca_params, ca_key) = certificate_authority(&opts.out, &opts.run, &validity)?;
+    let issuer = rcgen::Issuer::new(ca_params, &ca_key);
+
+    let roles = Role::all(opts.agents);
+    let passwords: Vec<String> = roles.iter().map(|_| password()).collect();
+    let set = RoleSet {
+        out: &opts.out,
+        mount: &mount,
+        run: &opts.run,
+        agents: opts.agents,
+        roles: &roles,
+        passwords: &passwords,
+        acl: acl(&keys, opts.agents),
+    };
+    for idx in 0..roles.len() {
+        set.write_role(idx, &issuer, &validity)?;
+    }
+    let manifest = Manifest {
+        run: opts.run.clone(),
+        agents: opts.agents,
+        roles: roles.iter().map(Role::name).collect(),
+        mount,
+        not_after_unix: i64::try_from(validity.not_after.as_secs()).unwrap_or(i64::MAX),
+    };
+    write_file(
+        &manifest_path,
+        &serde_json::to_string_pretty(&manifest).expect("json"),
+        false,
+    )?;
+    Ok(manifest)
+}
+
+/// The options' bounds, and no key set overwritten without `force`.
+fn check(opts: &KeyOptions) -> Result<(), SecureError> {
     if opts.agents == 0 || opts.agents > 1000 {
         return Err(SecureError::Invalid(format!(
             "--agents must be 1-1000, got {}",
@@ -210,63 +257,103 @@ pub fn generate(opts: &KeyOptions) -> Result<Manifest, SecureError> {
             "--valid-days must be at least 1".into(),
         ));
     }
-    let manifest_path = opts.out.join(MANIFEST_FILE);
-    if manifest_path.exists() && !opts.force {
+    if opts.out.join(MANIFEST_FILE).exists() && !opts.force {
         return Err(SecureError::Invalid(format!(
             "{} already holds a key set; pass --force to replace it",
             opts.out.display()
         )));
     }
-    if manifest_path.exists() {
-        // --force: the previous set goes entirely (a smaller N must not leave old roles).
-        for entry in std::fs::read_dir(&opts.out).map_err(io(&opts.out))? {
-            let path = entry.map_err(io(&opts.out))?.path();
-            let name = path.file_name().and_then(|f| f.to_str()).unwrap_or("");
-            let ours = [".cert.pem", ".key.pem", ".dict", ".json5"]
-                .iter()
-                .any(|x| name.ends_with(x))
-                || name == MANIFEST_FILE;
-            if ours {
-                std::fs::remove_file(&path).map_err(io(&path))?;
-            }
+    Ok(())
+}
+
+/// Removes the files of a previous key set from `dir` (nothing else in it).
+fn remove_previous(dir: &Path) -> Result<(), SecureError> {
+    for entry in std::fs::read_dir(dir).map_err(io(dir))? {
+        let path = entry.map_err(io(dir))?.path();
+        let name = path.file_name().and_then(|f| f.to_str()).unwrap_or("");
+        let ours = [".cert.pem", ".key.pem", ".dict", ".json5"]
+            .iter()
+            .any(|x| name.ends_with(x))
+            || name == MANIFEST_FILE;
+        if ours {
+            std::fs::remove_file(&path).map_err(io(&path))?;
         }
     }
-    std::fs::create_dir_all(&opts.out).map_err(io(&opts.out))?;
-    let mount = match &opts.mount {
-        Some(m) => m.clone(),
-        None => std::fs::canonicalize(&opts.out).map_err(io(&opts.out))?,
-    };
-    let now = rcgen::date_time_ymd(1970, 1, 1)
-        + std::time::SystemTime::now()
+    Ok(())
+}
+
+/// When the run's certificates are valid, as times since the Unix epoch.
+struct Validity {
+    not_before: std::time::Duration,
+    not_after: std::time::Duration,
+}
+
+impl Validity {
+    /// From a day ago (slack for clocks behind ours) to `days` from now.
+    fn days(days: u32) -> Self {
+        let now = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .unwrap_or_default();
-    // A day of slack for clocks behind ours.
-    let not_before = now - std::time::Duration::from_secs(86_400);
-    let not_after = now + std::time::Duration::from_secs(86_400 * u64::from(opts.valid_days));
+        let day = std::time::Duration::from_secs(86_400);
+        Self {
+            not_before: now.saturating_sub(day),
+            not_after: now + day * days,
+        }
+    }
 
+    /// Sets `params`' validity to this one.
+    fn apply(&self, params: &mut rcgen::CertificateParams) {
+        let epoch = rcgen::date_time_ymd(1970, 1, 1);
+        params.not_before = epoch + self.not_before;
+        params.not_after = epoch + self.not_after;
+    }
+}
+
+/// The run's CA: writes its certificate to `out`'s CA file and returns its parameters
+/// and key, which sign the roles' certificates (the key is never written).
+fn certificate_authority(
+    out: &Path,
+    run: &str,
+    validity: &Validity,
+) -> Result<(rcgen::CertificateParams, rcgen::KeyPair), SecureError> {
     let ca_key = rcgen::KeyPair::generate()?;
     let mut ca_params = rcgen::CertificateParams::new(Vec::<String>::new())?;
     ca_params.distinguished_name = rcgen::DistinguishedName::new();
-    ca_params.distinguished_name.push(
-        rcgen::DnType::CommonName,
-        format!("netmarl run {} CA", opts.run),
-    );
+    ca_params
+        .distinguished_name
+        .push(rcgen::DnType::CommonName, format!("netmarl run {run} CA"));
     ca_params.is_ca = rcgen::IsCa::Ca(rcgen::BasicConstraints::Constrained(0));
     ca_params.key_usages = vec![
         rcgen::KeyUsagePurpose::KeyCertSign,
         rcgen::KeyUsagePurpose::CrlSign,
     ];
-    ca_params.not_before = not_before;
-    ca_params.not_after = not_after;
+    validity.apply(&mut ca_params);
     let ca_cert = ca_params.self_signed(&ca_key)?;
-    let issuer = rcgen::Issuer::new(ca_params, &ca_key);
-    let ca_path = opts.out.join(CA_FILE);
-    write_file(&ca_path, &ca_cert.pem(), false)?;
+    write_file(&out.join(CA_FILE), &ca_cert.pem(), false)?;
+    Ok((ca_params, ca_key))
+}
 
-    let roles = Role::all(opts.agents);
-    let passwords: Vec<String> = roles.iter().map(|_| password()).collect();
-    let acl = acl(&keys, opts.agents);
-    for (idx, role) in roles.iter().enumerate() {
+/// One run's roles and what their files hold in common.
+struct RoleSet<'a> {
+    out: &'a Path,
+    mount: &'a Path,
+    run: &'a str,
+    agents: usize,
+    roles: &'a [Role],
+    passwords: &'a [String],
+    acl: serde_json::Value,
+}
+
+impl RoleSet<'_> {
+    /// Writes role `idx`'s certificate and key (signed by `issuer`), the dictionary of
+    /// those who may dial it, and its zenoh config (TLS, user/password, the ACL).
+    fn write_role(
+        &self,
+        idx: usize,
+        issuer: &rcgen::Issuer<'_, &rcgen::KeyPair>,
+        validity: &Validity,
+    ) -> Result<(), SecureError> {
+        let role = self.roles[idx];
         let name = role.name();
         let key = rcgen::KeyPair::generate()?;
         let mut params = rcgen::CertificateParams::new(vec![name.clone(), "localhost".into()])?;
@@ -283,29 +370,20 @@ pub fn generate(opts: &KeyOptions) -> Result<Manifest, SecureError> {
             rcgen::ExtendedKeyUsagePurpose::ServerAuth,
             rcgen::ExtendedKeyUsagePurpose::ClientAuth,
         ];
-        params.not_before = not_before;
-        params.not_after = not_after;
-        let cert = params.signed_by(&key, &issuer)?;
+        validity.apply(&mut params);
+        let cert = params.signed_by(&key, issuer)?;
         let cert_file = format!("{name}.cert.pem");
         let key_file = format!("{name}.key.pem");
-        write_file(&opts.out.join(&cert_file), &cert.pem(), false)?;
-        write_file(&opts.out.join(&key_file), &key.serialize_pem(), true)?;
-        let dial = dialers(*role, opts.agents);
+        write_file(&self.out.join(&cert_file), &cert.pem(), false)?;
+        write_file(&self.out.join(&key_file), &key.serialize_pem(), true)?;
         let dict_file = format!("{name}.dict");
-        if !dial.is_empty() {
-            let mut text = String::new();
-            for d in &dial {
-                let j = roles
-                    .iter()
-                    .position(|r| r == d)
-                    .expect("a role of the run");
-                text.push_str(&format!("{}:{}\n", d.name(), passwords[j]));
-            }
-            write_file(&opts.out.join(&dict_file), &text, true)?;
+        let dictionary = self.dictionary(role);
+        if let Some(text) = &dictionary {
+            write_file(&self.out.join(&dict_file), text, true)?;
         }
-        let at = |f: &str| mount.join(f).display().to_string();
-        let mut usrpwd = json!({ "user": name, "password": passwords[idx] });
-        if !dial.is_empty() {
+        let at = |f: &str| self.mount.join(f).display().to_string();
+        let mut usrpwd = json!({ "user": name, "password": self.passwords[idx] });
+        if dictionary.is_some() {
             usrpwd["dictionary_file"] = json!(at(&dict_file));
         }
         let config = json!({
@@ -325,30 +403,34 @@ pub fn generate(opts: &KeyOptions) -> Result<Manifest, SecureError> {
                 },
                 "auth": { "usrpwd": usrpwd },
             },
-            "access_control": acl,
+            "access_control": self.acl,
         });
         let text = format!(
             "// netmarl run `{}`, role {name}: generated by `netmarl keys`; secret (mode 0600).\n{}\n",
-            opts.run,
+            self.run,
             serde_json::to_string_pretty(&config).expect("json")
         );
-        write_file(&role.config_file(&opts.out), &text, true)?;
+        write_file(&role.config_file(self.out), &text, true)
     }
-    let manifest = Manifest {
-        run: opts.run.clone(),
-        agents: opts.agents,
-        roles: roles.iter().map(Role::name).collect(),
-        mount,
-        not_after_unix: not_after.unix_timestamp(),
-    };
-    write_file(
-        &manifest_path,
-        &serde_json::to_string_pretty(&manifest).expect("json"),
-        false,
-    )?;
-    Ok(manifest)
-}
 
+    /// The user:password lines of the roles that may dial `role` (none: nobody dials it).
+    fn dictionary(&self, role: Role) -> Option<String> {
+        let dial = dialers(role, self.agents);
+        if dial.is_empty() {
+            return None;
+        }
+        let mut text = String::new();
+        for d in &dial {
+            let j = self
+                .roles
+                .iter()
+                .position(|r| r == d)
+                .expect("a role of the run");
+            text.push_str(&format!("{}:{}\n", d.name(), self.passwords[j]));
+        }
+        Some(text)
+    }
+}
 /// What one subject may do, as key expressions relative to the run prefix.
 struct Grants {
     /// Puts it may send (accepted from it on ingress).
