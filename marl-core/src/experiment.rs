@@ -3,6 +3,7 @@
 //! in parallel, shows progress and writes files; nothing here does I/O.
 
 use std::collections::BTreeMap;
+use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
@@ -205,6 +206,78 @@ pub fn pick_agents(seed: u64, n: usize, count: usize) -> Vec<usize> {
     picked
 }
 
+/// The simulator one learning job runs: the networked agents or the centralized controller.
+enum Runner {
+    Net(Box<NetworkedSim>),
+    Cent(Box<CentralizedSim>),
+}
+
+impl Runner {
+    fn new(scheme: Scheme, model: &Arc<Model>) -> Self {
+        match scheme {
+            Scheme::Networked => Runner::Net(Box::new(NetworkedSim::new(model.clone()))),
+            Scheme::Centralized => Runner::Cent(Box::new(CentralizedSim::new(model.clone()))),
+        }
+    }
+
+    fn step(&mut self) -> Result<RoundStats, AgentError> {
+        match self {
+            Runner::Net(sim) => sim.step(),
+            Runner::Cent(sim) => sim.step(),
+        }
+    }
+
+    /// Appends the probe's Q to each followed curve: the followed agents' critics
+    /// (networked), or the controller's (centralized, one curve).
+    fn push_q(&self, probe: &critic::CriticPoint, q_agents: &[usize], curves: &mut [Vec<f64>]) {
+        match self {
+            Runner::Net(sim) => {
+                for (c, &i) in curves.iter_mut().zip(q_agents) {
+                    c.push(probe.q(sim.agents()[i].w()));
+                }
+            }
+            Runner::Cent(sim) => curves[0].push(probe.q(sim.controller().w())),
+        }
+    }
+
+    fn thetas(&self) -> Vec<Theta> {
+        match self {
+            Runner::Net(sim) => sim.agents().iter().map(|a| *a.theta()).collect(),
+            Runner::Cent(sim) => sim.controller().thetas().to_vec(),
+        }
+    }
+}
+
+/// Running sums of one job's averaged reward: over the last tenth of its steps (the tail)
+/// and over the current curve bucket.
+struct RewardSums {
+    tail_from: u64,
+    tail: (f64, u64),
+    bucket: (f64, u64),
+}
+
+impl RewardSums {
+    fn add(&mut self, round: u64, r: f64) {
+        if round > self.tail_from {
+            self.tail.0 += r;
+            self.tail.1 += 1;
+        }
+        self.bucket.0 += r;
+        self.bucket.1 += 1;
+    }
+
+    /// The bucket's mean, starting a new bucket.
+    fn take_bucket(&mut self) -> f64 {
+        let mean = self.bucket.0 / self.bucket.1 as f64;
+        self.bucket = (0.0, 0);
+        mean
+    }
+
+    fn tail_mean(&self) -> f64 {
+        self.tail.0 / self.tail.1.max(1) as f64
+    }
+}
+
 /// Runs one learning job. `tick(steps)` is called every 1,000 steps with the steps done
 /// since the last call; when `cancelled()` turns true the run stops and returns `None`.
 pub fn run_learning(
@@ -222,24 +295,18 @@ pub fn run_learning(
         ..spec.base.clone()
     };
     let model = Model::new(cfg.clone()).expect("experiment configs are validated up front");
-    let n = cfg.n;
     let probe = model.probe_point();
     let q_agents = match algorithm.scheme {
-        Scheme::Networked => pick_agents(seed, n, spec.q_agents),
+        Scheme::Networked => pick_agents(seed, cfg.n, spec.q_agents),
         Scheme::Centralized => Vec::new(),
     };
-    enum Runner {
-        Net(Box<NetworkedSim>),
-        Cent(Box<CentralizedSim>),
-    }
-    let mut runner = match algorithm.scheme {
-        Scheme::Networked => Runner::Net(Box::new(NetworkedSim::new(model.clone()))),
-        Scheme::Centralized => Runner::Cent(Box::new(CentralizedSim::new(model.clone()))),
-    };
+    let mut runner = Runner::new(algorithm.scheme, &model);
     let bucket = (spec.steps / spec.curve_points as u64).max(1);
-    let tail_from = spec.steps - spec.steps / 10;
-    let (mut tail_sum, mut tail_count) = (0.0, 0u64);
-    let (mut bucket_sum, mut bucket_count) = (0.0, 0u64);
+    let mut sums = RewardSums {
+        tail_from: spec.steps - spec.steps / 10,
+        tail: (0.0, 0),
+        bucket: (0.0, 0),
+    };
     let mut rec = RunRecord {
         critic,
         algorithm,
@@ -256,11 +323,7 @@ pub fn run_learning(
     let mut since_tick = 0;
     // Round 0 only bootstraps (no learning step), so `steps` learning steps take `steps + 1` rounds.
     for round in 0..=spec.steps {
-        let stats: Result<RoundStats, AgentError> = match &mut runner {
-            Runner::Net(sim) => sim.step(),
-            Runner::Cent(sim) => sim.step(),
-        };
-        let stats = match stats {
+        let stats = match runner.step() {
             Ok(s) => s,
             Err(AgentError::Diverged(t)) => {
                 rec.diverged_at = Some(t);
@@ -272,24 +335,11 @@ pub fn run_learning(
         if round == 0 {
             continue;
         }
-        if round > tail_from {
-            tail_sum += stats.mean_reward;
-            tail_count += 1;
-        }
-        bucket_sum += stats.mean_reward;
-        bucket_count += 1;
+        sums.add(round, stats.mean_reward);
         if round % bucket == 0 || round == spec.steps {
-            rec.reward_curve.push(bucket_sum / bucket_count as f64);
+            rec.reward_curve.push(sums.take_bucket());
             rec.disagreement_curve.push(stats.disagreement);
-            (bucket_sum, bucket_count) = (0.0, 0);
-            match &runner {
-                Runner::Net(sim) => {
-                    for (c, &i) in rec.q_curves.iter_mut().zip(&q_agents) {
-                        c.push(probe.q(sim.agents()[i].w()));
-                    }
-                }
-                Runner::Cent(sim) => rec.q_curves[0].push(probe.q(sim.controller().w())),
-            }
+            runner.push_q(&probe, &q_agents, &mut rec.q_curves);
         }
         since_tick += 1;
         if since_tick == 1000 {
@@ -302,12 +352,8 @@ pub fn run_learning(
         rec.disagreement_final = stats.disagreement_max;
     }
     tick(since_tick);
-    let thetas: Vec<Theta> = match &runner {
-        Runner::Net(sim) => sim.agents().iter().map(|a| *a.theta()).collect(),
-        Runner::Cent(sim) => sim.controller().thetas().to_vec(),
-    };
-    rec.j_final = eval::evaluate(&model.env, cfg.sigma, seed, &thetas, spec.eval);
-    rec.tail_reward = tail_sum / tail_count.max(1) as f64;
+    rec.j_final = eval::evaluate(&model.env, cfg.sigma, seed, &runner.thetas(), spec.eval);
+    rec.tail_reward = sums.tail_mean();
     Some(rec)
 }
 
