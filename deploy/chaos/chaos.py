@@ -260,6 +260,7 @@ class Suite:
     def __init__(self, stack, hold, cycles, checkpoint_every, clock_ms=0):
         self.stack, self.hold, self.cycles, self.ckpt = stack, hold, cycles, checkpoint_every
         self.clock_ms = clock_ms
+        self.lossy_agent = 4
         self.sampler = Sampler(stack)
         self.rows, self.failures = [], []
         self.expected_restarts = {}
@@ -454,7 +455,7 @@ class Suite:
     # loss, 12 points under the lowest run), 50 % at 10 % (13 under), 30 % at 40 % (the
     # issue's figure, 36 under) and 50 % on the plant link (18 under).
     def _lossy(self, row, p, peer=None, min_ratio=0.5):
-        node = 4
+        node = self.lossy_agent
         row["loss_probability"] = p
         where = f"agent-{node} <-> plant" if peer else f"agent-{node}, every link"
         self._partitioned(row, lambda: self.stack.lossy(f"agent-{node}", p, peer),
@@ -473,7 +474,7 @@ class Suite:
         self._lossy(row, 0.2, peer=PLANT_IP)
 
     def pause(self, row):
-        x = 5
+        x = 5 if self.stack.n > 5 else self.stack.n - 1
         base = self.phase(self.hold / 2)
         plateau = median_dis(base) or self.plateau
         stale0 = sum(late_gossip(self.stack.agent_state(i)) for i in range(self.stack.n) if i != x)
@@ -504,7 +505,7 @@ class Suite:
                    f"{rec_rounds} rounds after the unpause")
 
     def kill(self, row):
-        x = 6
+        x = 6 if self.stack.n > 6 else self.stack.n - 2
         svc = f"agent-{x}"
         base = self.phase(self.hold / 2)
         lost, rejoin, torn, cycles = [], [], 0, 0
@@ -656,7 +657,7 @@ class Suite:
         self.plateau = median_dis(s)
 
     def clock_loss(self, row):
-        node, prob = 4, 0.2
+        node, prob = self.lossy_agent, 0.2
         row["loss_probability"] = prob
         base = self.phase(self.hold / 2)
         steps0 = [self.stack.agent_state(i)["steps"] for i in range(self.stack.n)]
@@ -814,6 +815,8 @@ def main():
     ap.add_argument("--cycles", type=int, default=20, help="kill -9 / restart cycles")
     ap.add_argument("--checkpoint-every", type=int, default=20)
     ap.add_argument("--topology", default="full")
+    ap.add_argument("--lossy-agent", type=int, default=4,
+                    help="the agent the loss rows drop packets of (default 4; N = 4 stacks: 0-3)")
     ap.add_argument("--only", default="", help="comma-separated scenarios (baseline always runs)")
     ap.add_argument("--clock-ms", type=int, default=0,
                     help="the stack's plant clock period (deploy/up.sh N --period-ms P): run the clock scenarios")
@@ -827,10 +830,13 @@ def main():
     a = ap.parse_args()
     if a.with_clock and not os.path.exists(a.with_clock):
         sys.exit(f"error: --with-clock {a.with_clock}: no such report")
+    if not 0 <= a.lossy_agent < a.n:
+        sys.exit(f"error: --lossy-agent {a.lossy_agent}: the stack has agents 0-{a.n - 1}")
     if os.geteuid() != 0:
         sys.exit("error: run as root (nsenter + iptables in the containers' namespaces)")
     stack = Stack(a.project, a.n, a.dashboard_port)
     suite = Suite(stack, a.hold, a.cycles, a.checkpoint_every, a.clock_ms)
+    suite.lossy_agent = a.lossy_agent
     only = set(filter(None, a.only.split(",")))
     suite.run(only)
     report = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "n": a.n,
