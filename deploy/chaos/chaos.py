@@ -638,8 +638,9 @@ class Suite:
                    f"{tps:.2f} ticks/s")
         # The bound: p99 <= 1.1 x the period (22 ms at 20 ms). Measured on the
         # 2-core CI host with N = 8 at 20 ms since the plant wakes at its ticks on the OS
-        # timer (runtime::Clock::precise), three runs: fault-free 20.72 / 21.13 / 21.32 ms,
-        # 20 % loss on one agent 21.03 / 20.78 / 20.75 ms; the worst is 0.68 ms inside it.
+        # timer (runtime::Clock::precise), four runs: fault-free 20.72 / 21.13 / 21.32 /
+        # 21.03 ms, 20 % loss on one agent 21.03 / 20.78 / 20.75 / 21.53 ms; the worst is
+        # 0.47 ms inside it.
         # (On tokio's millisecond timer, before: 22.2-23.7 ms.)
         limit = 1.1 * period
         self.check(row, f"p99 tick interval <= {limit:g} ms", plant["tick_p99_ms"] <= limit,
