@@ -181,16 +181,34 @@ fn the_dashboard_reports_what_the_agents_report_and_keeps_history_across_a_resta
             },
         );
         // The per-edge totals are the agent's own: each neighbour's gossip, delivered,
-        // late and missing, as agent i counted it.
-        let edges = get_json(dash, "/api/v1/edges").unwrap();
-        for (j, counts) in own["edges"].as_object().unwrap() {
+        // late and missing, as agent i counted it. The edge window is fed by the state
+        // polls only (the live fetch above refreshed the agent's row, not the window), so
+        // an edge shows once a poll has seen it: wait for that poll.
+        let own_edges = own["edges"].as_object().unwrap();
+        let edges = wait_or(
+            "the edge window to hold agent i's edges",
+            Duration::from_secs(10),
+            || {
+                let edges = get_json(dash, "/api/v1/edges")?;
+                let listed = edges["edges"].as_array()?;
+                own_edges
+                    .keys()
+                    .all(|j| {
+                        let j: usize = j.parse().unwrap();
+                        listed.iter().any(|e| e["from"] == j && e["to"] == i)
+                    })
+                    .then_some(edges)
+            },
+            || format!("agent {i}'s own edges: {}", own["edges"]),
+        );
+        for (j, counts) in own_edges {
             let j: usize = j.parse().unwrap();
             let e = edges["edges"]
                 .as_array()
                 .unwrap()
                 .iter()
                 .find(|e| e["from"] == j && e["to"] == i)
-                .unwrap_or_else(|| panic!("edge {j} -> {i} missing: {edges}"));
+                .expect("waited for above");
             for field in ["delivered", "late", "missing"] {
                 assert_eq!(e["total"][field], counts[field], "{j} -> {i} {field}: {e}");
             }
