@@ -164,11 +164,8 @@ where
                     None => return Ok(Ended::Closed),
                 },
                 () = sleep_until(wake.map(|t| early(clock.instant(t), lead))) => {
-                    if let Some(t) = wake {
-                        let rest = clock.instant(t).saturating_duration_since(Instant::now());
-                        if !rest.is_zero() && !lead.is_zero() {
-                            tokio::task::block_in_place(|| std::thread::sleep(rest));
-                        }
+                    if let Some(t) = wake.filter(|_| !lead.is_zero()) {
+                        sleep_rest(clock.instant(t));
                     }
                     // The deadline has come: the top of the loop hands it over, after any
                     // event queued before it.
@@ -206,9 +203,17 @@ fn precise_lead(clock: &Clock) -> Duration {
     }
 }
 
-/// `at`, `lead` earlier (no earlier than the runtime's start).
+/// `at`, `lead` earlier (`at` itself if that is not representable).
 fn early(at: Instant, lead: Duration) -> Instant {
     at.checked_sub(lead).unwrap_or(at)
+}
+
+/// Sleeps on the worker thread until `at` (a precise clock's last stretch).
+fn sleep_rest(at: Instant) {
+    let rest = at.saturating_duration_since(Instant::now());
+    if !rest.is_zero() {
+        tokio::task::block_in_place(|| std::thread::sleep(rest));
+    }
 }
 
 /// Whether `f` is ready now (polled once, without waiting).
