@@ -1,4 +1,4 @@
-//! Carries out the core's commands against zenoh, the checkpoint file and the shared
+//! Carries out the core's commands against zenoh, the checkpoint writer and the shared
 //! status; and, at the end, undeclares what it declared.
 
 use std::collections::BTreeMap;
@@ -29,7 +29,8 @@ pub(crate) struct AgentExec {
     gossip_pubs: BTreeMap<usize, Publisher<'static>>,
     /// Held from readiness to the end.
     ready: Option<LivelinessToken>,
-    ckpt_path: PathBuf,
+    /// Checkpoints are written off the loop (a slow disk never delays a round).
+    writer: checkpoint::Writer,
     status: Arc<AgentStatus>,
 }
 
@@ -76,7 +77,7 @@ impl AgentExec {
             telemetry_pub,
             gossip_pubs: BTreeMap::new(),
             ready: None,
-            ckpt_path,
+            writer: checkpoint::Writer::spawn(ckpt_path)?,
             status,
         })
     }
@@ -93,10 +94,11 @@ impl AgentExec {
         publisher.put(payload).wait().zenoh("publish gossip")
     }
 
-    /// Undeclares the publishers (first in the teardown: nothing is sent after this) and
-    /// hands back the readiness token, undeclared later with the other tokens.
+    /// Waits for the last checkpoint to be on disk, undeclares the publishers (first in
+    /// the teardown: nothing is sent after this) and hands back the readiness token,
+    /// undeclared later with the other tokens.
     pub(crate) async fn close(self) -> (Result<(), RuntimeError>, Option<LivelinessToken>) {
-        let mut first = Ok(());
+        let mut first = self.writer.flush().map_err(RuntimeError::from);
         for p in self.gossip_pubs.into_values() {
             keep_first(
                 &mut first,
@@ -147,8 +149,8 @@ impl Executor<Command> for AgentExec {
                     .zenoh("publish telemetry")?;
             }
             Command::Checkpoint { round, snapshot } => {
-                checkpoint::save(&self.ckpt_path, CHECKPOINT_FORMAT, round, &*snapshot)
-                    .map_err(RuntimeError::from)?;
+                let encoded = checkpoint::encode(CHECKPOINT_FORMAT, round, &*snapshot);
+                self.writer.submit(encoded).map_err(RuntimeError::from)?;
             }
             Command::DeclareReady => {
                 let token = self

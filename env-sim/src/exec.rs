@@ -1,7 +1,6 @@
 //! The plant's command executor: carries out what [`PlantCore`](crate::PlantCore) asks,
-//! against zenoh, the checkpoint file, the HTTP snapshot and the log.
+//! against zenoh, the checkpoint writer, the HTTP snapshot and the log.
 
-use std::path::PathBuf;
 use std::sync::Arc;
 
 use protocol::zenoh::Wait;
@@ -21,7 +20,8 @@ pub(crate) struct Exec {
     pub(crate) pending: Arc<Pending>,
     pub(crate) status: Arc<PlantStatus>,
     pub(crate) control_key: String,
-    pub(crate) ckpt_path: PathBuf,
+    /// Checkpoints are written off the loop (a slow disk never delays a tick).
+    pub(crate) writer: checkpoint::Writer,
 }
 
 impl Executor<Command> for Exec {
@@ -42,7 +42,8 @@ impl Executor<Command> for Exec {
             }
             Command::Status(msg) => put(&self.pubs.status, protocol::encode(&msg), "status")?,
             Command::Checkpoint(ck) => {
-                checkpoint::save(&self.ckpt_path, CHECKPOINT_FORMAT, ck.round, &*ck)?
+                let encoded = checkpoint::encode(CHECKPOINT_FORMAT, ck.round, &*ck);
+                self.writer.submit(encoded)?
             }
             Command::Reply { id, reply } => {
                 // A query the bounded map already dropped has ended unanswered.

@@ -147,6 +147,7 @@ async fn serve(
     ckpt_path: PathBuf,
     shutdown: impl Future<Output = ()>,
 ) -> Result<(), RuntimeError> {
+    let writer = checkpoint::Writer::spawn(ckpt_path)?;
     let (events, mut rx) = runtime::events::channel(queue_capacity(spec.config.n));
     let pending = Arc::new(Pending::default());
     let wiring = Wiring {
@@ -171,9 +172,11 @@ async fn serve(
         pending,
         status,
         control_key: keys.control(),
-        ckpt_path,
+        writer,
     };
     let ran = drive(core, &mut exec, &mut rx, shutdown).await;
+    // The last checkpoint is on disk before the plant reports its end.
+    let ran = ran.and(exec.writer.flush().map_err(RuntimeError::from));
     exec.pending.clear();
     let publishers = exec.pubs.undeclare().await;
     let rest = declared.undeclare().await;

@@ -44,7 +44,8 @@ pub enum Flow {
 
 /// Carries out a core's commands against the outside world (zenoh, files, the shared
 /// snapshot HTTP reads). Synchronous: zenoh's puts and declarations resolve at once, and
-/// a checkpoint is a short fsync'd write.
+/// a checkpoint is handed to a writer thread (`protocol::checkpoint::Writer`): the fsync
+/// that can take 100 ms behind other writes never runs on the loop.
 pub trait Executor<C> {
     /// The runtime's error.
     type Error;
