@@ -6,7 +6,11 @@ static addresses (chaos rules cut by IP). Wiring is explicit, one dialer per edg
 plant and every agent listen on 7447; agent i dials the plant and every agent j > i; the
 dashboard dials everybody (peers only see direct sessions). Each service has a named
 volume on /data (checkpoints, history), `init: true`, a restart policy and a healthcheck
-through the binary itself. The dashboard is published on 127.0.0.1 only.
+through the binary itself, every 30 s: each check is a `docker exec` (runc starts a process
+in the container), and at every 2 s across the 10 containers of N = 8 those bursts were the
+main jitter of a plant on a 20 ms clock (tick p99 20.7-23.8 ms over 13 windows, ticks overrun; 20.1-20.4 ms
+with checks every 60 s). Nothing here waits on the health status: `up.sh`, the chaos suite
+and the tests read the services' HTTP. The dashboard is published on 127.0.0.1 only.
 
 With --secure, every endpoint is QUIC and every service mounts the key set of
 `netmarl keys --mount /keys` (written next to the compose file, in ./keys) read-only on
@@ -47,10 +51,10 @@ def service(name, command, volume, extra="", secure=False):
         ipv4_address: {ip(name)}
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 {extra}"""
 
 

@@ -29,10 +29,10 @@ services:
         ipv4_address: 172.28.0.10
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-0:
     image: netmarl:local
@@ -96,10 +96,10 @@ services:
         ipv4_address: 172.28.0.20
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-1:
     image: netmarl:local
@@ -161,10 +161,10 @@ services:
         ipv4_address: 172.28.0.21
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-2:
     image: netmarl:local
@@ -224,10 +224,10 @@ services:
         ipv4_address: 172.28.0.22
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-3:
     image: netmarl:local
@@ -285,10 +285,10 @@ services:
         ipv4_address: 172.28.0.23
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-4:
     image: netmarl:local
@@ -344,10 +344,10 @@ services:
         ipv4_address: 172.28.0.24
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-5:
     image: netmarl:local
@@ -401,10 +401,10 @@ services:
         ipv4_address: 172.28.0.25
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-6:
     image: netmarl:local
@@ -456,10 +456,10 @@ services:
         ipv4_address: 172.28.0.26
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-7:
     image: netmarl:local
@@ -509,10 +509,10 @@ services:
         ipv4_address: 172.28.0.27
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-8:
     image: netmarl:local
@@ -560,10 +560,10 @@ services:
         ipv4_address: 172.28.0.28
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-9:
     image: netmarl:local
@@ -609,10 +609,10 @@ services:
         ipv4_address: 172.28.0.29
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-10:
     image: netmarl:local
@@ -656,10 +656,10 @@ services:
         ipv4_address: 172.28.0.30
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-11:
     image: netmarl:local
@@ -701,10 +701,10 @@ services:
         ipv4_address: 172.28.0.31
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-12:
     image: netmarl:local
@@ -744,10 +744,10 @@ services:
         ipv4_address: 172.28.0.32
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-13:
     image: netmarl:local
@@ -785,10 +785,10 @@ services:
         ipv4_address: 172.28.0.33
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-14:
     image: netmarl:local
@@ -824,10 +824,10 @@ services:
         ipv4_address: 172.28.0.34
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-15:
     image: netmarl:local
@@ -861,10 +861,10 @@ services:
         ipv4_address: 172.28.0.35
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-16:
     image: netmarl:local
@@ -896,10 +896,10 @@ services:
         ipv4_address: 172.28.0.36
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-17:
     image: netmarl:local
@@ -929,10 +929,10 @@ services:
         ipv4_address: 172.28.0.37
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-18:
     image: netmarl:local
@@ -960,10 +960,10 @@ services:
         ipv4_address: 172.28.0.38
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-19:
     image: netmarl:local
@@ -989,10 +989,10 @@ services:
         ipv4_address: 172.28.0.39
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   dashboard:
     image: netmarl:local
@@ -1054,10 +1054,10 @@ services:
         ipv4_address: 172.28.0.5
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:18000"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
     environment:
       - NETMARL_DASHBOARD_TOKEN=${NETMARL_DASHBOARD_TOKEN:-}
     ports:

@@ -29,10 +29,10 @@ services:
         ipv4_address: 172.28.0.10
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-0:
     image: netmarl:local
@@ -72,10 +72,10 @@ services:
         ipv4_address: 172.28.0.20
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-1:
     image: netmarl:local
@@ -113,10 +113,10 @@ services:
         ipv4_address: 172.28.0.21
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-2:
     image: netmarl:local
@@ -152,10 +152,10 @@ services:
         ipv4_address: 172.28.0.22
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-3:
     image: netmarl:local
@@ -189,10 +189,10 @@ services:
         ipv4_address: 172.28.0.23
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-4:
     image: netmarl:local
@@ -224,10 +224,10 @@ services:
         ipv4_address: 172.28.0.24
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-5:
     image: netmarl:local
@@ -257,10 +257,10 @@ services:
         ipv4_address: 172.28.0.25
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-6:
     image: netmarl:local
@@ -288,10 +288,10 @@ services:
         ipv4_address: 172.28.0.26
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   agent-7:
     image: netmarl:local
@@ -317,10 +317,10 @@ services:
         ipv4_address: 172.28.0.27
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
 
   dashboard:
     image: netmarl:local
@@ -358,10 +358,10 @@ services:
         ipv4_address: 172.28.0.5
     healthcheck:
       test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:18000"]
-      interval: 2s
+      interval: 30s
       timeout: 3s
-      retries: 5
-      start_period: 5s
+      retries: 3
+      start_period: 10s
     environment:
       - NETMARL_DASHBOARD_TOKEN=${NETMARL_DASHBOARD_TOKEN:-}
     ports:
