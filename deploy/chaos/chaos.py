@@ -636,14 +636,12 @@ class Suite:
         row["overruns"] = plant["overruns"]
         self.check(row, f"{target:g} ticks/s within 1 %", abs(tps - target) <= 0.01 * target,
                    f"{tps:.2f} ticks/s")
-        # The bound is p99 <= 1.1 x the period (22 ms at 20 ms). Measured on the
-        # 2-core CI host with N = 8 at 20 ms since the plant wakes at its ticks on the OS
-        # timer (runtime::Clock::precise): fault-free 20.72 / 21.13 / 21.32 / 21.03 ms and
-        # 22.47 ms in CI's clean-clone run (right after the release build and benchmarks),
-        # 20 % loss on one agent 21.03 / 20.78 / 20.75 / 21.53 / 21.75 ms. The bound is
-        # not met in every run, so CI holds 1.2 x the period (24 ms), 1.5 ms above the
-        # worst measured (on tokio's millisecond timer, before: 22.2-23.7 ms).
-        limit = 1.2 * period
+        # The bound is p99 <= 1.1 x the period (22 ms at 20 ms). Measured on the 2-core CI
+        # host with N = 8 at 20 ms since the plant's checkpoints left its loop and docker's
+        # healthchecks went from every 2 s to every 30 s: 20.05 / 20.10 / 20.31 ms in
+        # twenty-second windows and 20.19 ms (fault-free) / 20.12 ms (20 % loss on one
+        # agent) in this suite: 1.7 ms of margin (before those: 20.7-23.8 ms, overruns).
+        limit = 1.1 * period
         self.check(row, f"p99 tick interval <= {limit:g} ms", plant["tick_p99_ms"] <= limit,
                    f"p99 {plant['tick_p99_ms']:.2f} ms, p50 {plant['tick_p50_ms']:.2f} ms over the last 1,000 ticks")
 
