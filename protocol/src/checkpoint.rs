@@ -406,7 +406,8 @@ mod tests {
         let p = dir.path().join("w.ckpt");
         let w = Writer::spawn(p.clone()).unwrap();
         for round in 1..=50u64 {
-            w.submit(encode("x", round, &vec![round as f64; 32])).unwrap();
+            w.submit(encode("x", round, &vec![round as f64; 32]))
+                .unwrap();
         }
         w.flush().unwrap();
         let (written, superseded) = w.progress();
