@@ -77,7 +77,7 @@ impl AgentExec {
             telemetry_pub,
             gossip_pubs: BTreeMap::new(),
             ready: None,
-            writer: checkpoint::Writer::spawn(ckpt_path)?,
+            writer: checkpoint::Writer::spawn(ckpt_path, CHECKPOINT_FORMAT)?,
             status,
         })
     }
@@ -149,8 +149,9 @@ impl Executor<Command> for AgentExec {
                     .zenoh("publish telemetry")?;
             }
             Command::Checkpoint { round, snapshot } => {
-                let encoded = checkpoint::encode(CHECKPOINT_FORMAT, round, &*snapshot);
-                self.writer.submit(encoded).map_err(RuntimeError::from)?;
+                self.writer
+                    .submit(round, &*snapshot)
+                    .map_err(RuntimeError::from)?;
             }
             Command::DeclareReady => {
                 let token = self

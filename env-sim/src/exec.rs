@@ -9,7 +9,6 @@ use protocol::{PlantMsg, checkpoint};
 use runtime::{Executor, Flow, RuntimeError, ZenohResult};
 use tracing::{debug, info, warn};
 
-use crate::CHECKPOINT_FORMAT;
 use crate::core::{Command, LogLine};
 use crate::declare::{Pending, Publishers};
 use crate::http::PlantStatus;
@@ -41,10 +40,7 @@ impl Executor<Command> for Exec {
                 put(publisher, protocol::encode_round(&msg), "reward")?
             }
             Command::Status(msg) => put(&self.pubs.status, protocol::encode(&msg), "status")?,
-            Command::Checkpoint(ck) => {
-                let encoded = checkpoint::encode(CHECKPOINT_FORMAT, ck.round, &*ck);
-                self.writer.submit(encoded)?
-            }
+            Command::Checkpoint(ck) => self.writer.submit(ck.round, &*ck)?,
             Command::Reply { id, reply } => {
                 // A query the bounded map already dropped has ended unanswered.
                 if let Some(q) = self.pending.take(id) {

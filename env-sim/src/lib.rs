@@ -147,7 +147,7 @@ async fn serve(
     ckpt_path: PathBuf,
     shutdown: impl Future<Output = ()>,
 ) -> Result<(), RuntimeError> {
-    let writer = checkpoint::Writer::spawn(ckpt_path)?;
+    let writer = checkpoint::Writer::spawn(ckpt_path, CHECKPOINT_FORMAT)?;
     let (events, mut rx) = runtime::events::channel(queue_capacity(spec.config.n));
     let pending = Arc::new(Pending::default());
     let wiring = Wiring {

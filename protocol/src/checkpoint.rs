@@ -57,21 +57,13 @@ fn prev_of(path: &Path) -> PathBuf {
 }
 
 /// A checkpoint encoded for writing (header line and body), built on the caller's thread.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Encoded {
+struct Encoded {
     round: u64,
     bytes: Vec<u8>,
 }
 
-impl Encoded {
-    /// The round it was taken at.
-    pub fn round(&self) -> u64 {
-        self.round
-    }
-}
-
 /// Encodes `body` as checkpoint `format` of `round`.
-pub fn encode<T: Serialize>(format: &str, round: u64, body: &T) -> Encoded {
+fn encode<T: Serialize>(format: &str, round: u64, body: &T) -> Encoded {
     let body = serde_json::to_vec(body).expect("checkpoint bodies serialise");
     let header = Header {
         format: format.to_owned(),
@@ -97,7 +89,7 @@ pub fn save<T: Serialize>(
 }
 
 /// Writes an encoded checkpoint to `path`, atomically (see the module's layout).
-pub fn write(path: &Path, ck: &Encoded) -> Result<(), CheckpointError> {
+fn write(path: &Path, ck: &Encoded) -> Result<(), CheckpointError> {
     let dir = path
         .parent()
         .filter(|d| !d.as_os_str().is_empty())
@@ -143,6 +135,7 @@ pub fn write(path: &Path, ck: &Encoded) -> Result<(), CheckpointError> {
 /// failed is reported by the next [`submit`](Writer::submit) or [`flush`](Writer::flush),
 /// so a daemon stops on a broken disk one checkpoint later than a write in its loop would.
 pub struct Writer {
+    format: String,
     shared: Arc<Shared>,
     thread: Option<JoinHandle<()>>,
 }
@@ -170,8 +163,8 @@ struct Slot {
 }
 
 impl Writer {
-    /// Starts the writer thread for checkpoint file `path`.
-    pub fn spawn(path: PathBuf) -> Result<Self, CheckpointError> {
+    /// Starts the writer thread for checkpoints `format` in file `path`.
+    pub fn spawn(path: PathBuf, format: &str) -> Result<Self, CheckpointError> {
         let shared = Arc::new(Shared::default());
         let theirs = shared.clone();
         let name = path.clone();
@@ -180,14 +173,17 @@ impl Writer {
             .spawn(move || theirs.run(&path))
             .map_err(io(&name))?;
         Ok(Self {
+            format: format.to_owned(),
             shared,
             thread: Some(thread),
         })
     }
 
-    /// Queues `ck` for writing and returns at once; it replaces a checkpoint still waiting.
-    /// Fails with the error of an earlier write (reported once).
-    pub fn submit(&self, ck: Encoded) -> Result<(), CheckpointError> {
+    /// Encodes `body` as the checkpoint of `round` (on this thread) and queues it for
+    /// writing; returns at once, replacing a checkpoint still waiting. Fails with the
+    /// error of an earlier write (reported once).
+    pub fn submit<T: Serialize>(&self, round: u64, body: &T) -> Result<(), CheckpointError> {
+        let ck = encode(&self.format, round, body);
         let mut slot = self.shared.lock();
         if let Some(e) = slot.error.take() {
             return Err(e);
@@ -394,9 +390,14 @@ mod tests {
             bad, 0,
             "{bad} of {reads} reads found no intact newest generation"
         );
-        match load::<Vec<f64>>(&prev_of(&p), "x").unwrap() {
-            Loaded::Found { round, .. } => assert_eq!(round, 299),
-            Loaded::Fresh => panic!("no previous generation"),
+        assert_eq!(newest_round(&prev_of(&p)), 299);
+    }
+
+    /// The round of the intact checkpoint `path` holds (format "x", a list of numbers).
+    fn newest_round(path: &Path) -> u64 {
+        match load::<Vec<f64>>(path, "x").unwrap() {
+            Loaded::Found { round, .. } => round,
+            Loaded::Fresh => panic!("no checkpoint at {}", path.display()),
         }
     }
 
@@ -404,10 +405,9 @@ mod tests {
     fn the_writer_lands_the_newest_checkpoint_and_drop_writes_what_waits() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("w.ckpt");
-        let w = Writer::spawn(p.clone()).unwrap();
+        let w = Writer::spawn(p.clone(), "x").unwrap();
         for round in 1..=50u64 {
-            w.submit(encode("x", round, &vec![round as f64; 32]))
-                .unwrap();
+            w.submit(round, &vec![round as f64; 32]).unwrap();
         }
         w.flush().unwrap();
         let (written, superseded) = w.progress();
@@ -426,12 +426,9 @@ mod tests {
         save(&q, "x", 50, &vec![50.0; 32]).unwrap();
         assert_eq!(fs::read(&p).unwrap(), fs::read(&q).unwrap());
         // Dropped right after a submit: the waiting checkpoint is still written.
-        w.submit(encode("x", 51, &vec![1.0])).unwrap();
+        w.submit(51, &vec![1.0]).unwrap();
         drop(w);
-        match load::<Vec<f64>>(&p, "x").unwrap() {
-            Loaded::Found { round, .. } => assert_eq!(round, 51),
-            Loaded::Fresh => panic!("nothing written"),
-        }
+        assert_eq!(newest_round(&p), 51);
     }
 
     #[test]
@@ -440,13 +437,13 @@ mod tests {
         // The checkpoint's directory cannot be made: a file holds its name.
         let blocker = dir.path().join("not-a-dir");
         fs::write(&blocker, b"x").unwrap();
-        let w = Writer::spawn(blocker.join("c.ckpt")).unwrap();
-        w.submit(encode("x", 1, &1u8)).unwrap();
+        let w = Writer::spawn(blocker.join("c.ckpt"), "x").unwrap();
+        w.submit(1, &1u8).unwrap();
         assert!(matches!(w.flush(), Err(CheckpointError::Io { .. })));
         // Reported once; a later failure is reported by the next call.
         assert!(w.flush().is_ok());
-        w.submit(encode("x", 2, &2u8)).unwrap();
-        let again = w.flush().and_then(|()| w.submit(encode("x", 3, &3u8)));
+        w.submit(2, &2u8).unwrap();
+        let again = w.flush().and_then(|()| w.submit(3, &3u8));
         assert!(again.is_err(), "the second failure reaches the caller");
         assert_eq!(w.progress().0, None);
     }
