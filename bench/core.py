@@ -59,7 +59,7 @@ QUICK = {
     "replicate_steps": 200,
     "reps": 3,
     "verify": [(5, 60)],
-    "verify_large": [(20, 30)],
+    "verify_large": [(20, 30), (40, 30)],
 }
 
 

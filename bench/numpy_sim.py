@@ -71,7 +71,7 @@ class Config:
 
     def __init__(self, n, critic="compat", actor="epg", weights="uniform", phi=0.9,
                  sigma=0.1, reward="cost", t0=1000.0, critic_exponent=0.65,
-                 actor_exponent=0.85, theta_max=10.0, topology="random"):
+                 actor_exponent=0.85, theta_max=10.0, topology="random", step_rule="scaled"):
         if not 2 <= n <= 1000:
             raise ValueError(f"n = {n} is out of range: 2 <= n <= 1000")
         if critic not in ("paper", "compat"):
@@ -84,10 +84,17 @@ class Config:
             raise ValueError(f"unknown reward {reward!r}")
         if topology != "random":
             raise ValueError("only the paper's random graph is implemented")
+        if step_rule not in ("scaled", "paper"):
+            raise ValueError(f"unknown step rule {step_rule!r}")
         self.n, self.critic, self.actor, self.weights = n, critic, actor, weights
         self.phi, self.sigma, self.reward, self.t0 = phi, sigma, reward, t0
         self.critic_exponent, self.actor_exponent = critic_exponent, actor_exponent
         self.theta_max = theta_max
+        # marl-core's StepRule: `scaled`, with kappa = max(1, N/20), shifts the critic's
+        # offset to t0 * kappa^(1/x) and divides the actor's schedule by kappa.
+        kappa = max(1.0, n / 20.0) if step_rule == "scaled" else 1.0
+        self.critic_t0 = t0 * kappa ** (1.0 / critic_exponent)
+        self.actor_factor = 1.0 / kappa
         self.k = PAPER_K if critic == "paper" else POLICY_FEATURES * n + COMPAT_STATE_FEATURES
 
     @classmethod
@@ -95,7 +102,8 @@ class Config:
         return cls(n=c["n"], critic=c["critic"], actor=c["actor"], weights=c["weights"],
                    phi=c["phi"], sigma=c["sigma"], reward=c["reward"], t0=c["t0"],
                    critic_exponent=c["critic_exponent"], actor_exponent=c["actor_exponent"],
-                   theta_max=c["theta_max"], topology=c["topology"])
+                   theta_max=c["theta_max"], topology=c["topology"],
+                   step_rule=c.get("step_rule", "paper"))
 
 
 class Env:
@@ -271,8 +279,8 @@ class NetSim:
             prev = 1 - cur
             phi_prev, psi_prev, a_prev = self.points[prev], self.psis[prev], self.a_prev
             base = self.t + cfg.t0
-            beta_w = base ** -cfg.critic_exponent
-            beta_theta = base ** -cfg.actor_exponent
+            beta_w = (self.t + cfg.critic_t0) ** -cfg.critic_exponent
+            beta_theta = cfg.actor_factor * base ** -cfg.actor_exponent
             q = w @ self.points.T  # (n, 2): Q at both points for every agent's w
             delta = self.r_prev - self.mu + q[:, cur] - q[:, prev]
             mu = (1.0 - beta_w) * self.mu + beta_w * self.r_prev

@@ -11,7 +11,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser};
 use marl_core::config::{
-    ActorKind, CriticPreset, MixRule, RewardSign, RunConfig, TopologySpec, WeightRule,
+    ActorKind, CriticPreset, MixRule, RewardSign, RunConfig, StepRule, TopologySpec, WeightRule,
 };
 use protocol::{NetOptions, PROTOCOL_VERSION, RunSpec, Timing};
 
@@ -138,6 +138,10 @@ pub struct SpecArgs {
     /// Projection box of θ: every coordinate is clipped to [-theta_max, theta_max].
     #[arg(long, default_value_t = RunConfig::default().theta_max)]
     theta_max: f64,
+    /// How the stepsizes scale with N: `scaled` divides both schedules by max(1, N/20)
+    /// (the same as `paper` up to N = 20); `paper` keeps the paper's schedule at every N.
+    #[arg(long, default_value_t = RunConfig::default().step_rule)]
+    step_rule: StepRule,
     /// Longest wait for a neighbour's gossip per round, ms.
     #[arg(long, default_value_t = Timing::default().gossip_deadline_ms)]
     gossip_deadline_ms: u64,
@@ -188,7 +192,7 @@ impl SpecArgs {
 
     /// These flags as command-line arguments (to start a `netmarl plant` with them).
     pub fn to_args(&self) -> Vec<String> {
-        let pairs: [(&str, String); 21] = [
+        let pairs: [(&str, String); 22] = [
             ("--run", self.run.clone()),
             ("--n", self.n.to_string()),
             ("--seed", self.seed.to_string()),
@@ -204,6 +208,7 @@ impl SpecArgs {
             ("--critic-exponent", self.critic_exponent.to_string()),
             ("--actor-exponent", self.actor_exponent.to_string()),
             ("--theta-max", self.theta_max.to_string()),
+            ("--step-rule", self.step_rule.to_string()),
             ("--gossip-deadline-ms", self.gossip_deadline_ms.to_string()),
             ("--action-deadline-ms", self.action_deadline_ms.to_string()),
             ("--period-ms", self.period_ms.to_string()),
@@ -239,6 +244,7 @@ impl SpecArgs {
             critic_exponent: self.critic_exponent,
             actor_exponent: self.actor_exponent,
             theta_max: self.theta_max,
+            step_rule: self.step_rule,
         };
         config.validate().context("invalid run configuration")?;
         protocol::Keys::new(&self.run)?;
@@ -297,6 +303,7 @@ mod tests {
         ("--critic-exponent", "0.6"),
         ("--actor-exponent", "0.9"),
         ("--theta-max", "5"),
+        ("--step-rule", "paper"),
         ("--gossip-deadline-ms", "123"),
         ("--action-deadline-ms", "456"),
         ("--period-ms", "7"),

@@ -125,13 +125,84 @@ fn replicate_writes_the_summary_the_table_and_every_figure() {
     assert!(nonempty(&dir.path().join("fig_j.png")) && nonempty(&dir.path().join("fig_j.svg")));
 }
 
+/// `--n-sweep` runs the experiment at every N into `n<N>/` and compares them across N.
+#[test]
+fn replicate_n_sweep_writes_every_size_and_the_scaling_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = netmarl()
+        .args([
+            "replicate",
+            "--quick",
+            "--seeds",
+            "2",
+            "--steps",
+            "300",
+            "--critic",
+            "compat",
+            "--n-sweep",
+            "25,4",
+            "--out",
+        ])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "stdout: {stdout}\nstderr: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for n in [4, 25] {
+        let sub = dir.path().join(format!("n{n}"));
+        let summary: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(sub.join("summary.json")).unwrap()).unwrap();
+        assert_eq!(summary["config"]["base"]["n"], n);
+        assert!(nonempty(&sub.join("table.md")) && nonempty(&sub.join("fig_j.png")));
+    }
+    let scaling: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("scaling.json")).unwrap()).unwrap();
+    let rows = scaling["rows"].as_array().unwrap();
+    let ns: Vec<u64> = rows.iter().map(|r| r["n"].as_u64().unwrap()).collect();
+    assert_eq!(ns, [4, 25], "the sizes run in ascending order");
+    // The default rule: the paper's stepsizes up to N = 20, scaled by kappa = N/20 beyond.
+    assert_eq!(rows[0]["kappa"], 1.0);
+    assert_eq!(rows[0]["critic_t0"], 1000.0);
+    assert_eq!(rows[0]["actor_factor"], 1.0);
+    assert_eq!(rows[1]["kappa"], 1.25);
+    assert_eq!(rows[1]["actor_factor"], 0.8);
+    let t0 = rows[1]["critic_t0"].as_f64().unwrap();
+    assert!(
+        (t0 - 1000.0 * 1.25f64.powf(1.0 / 0.65)).abs() < 1e-9,
+        "{t0}"
+    );
+    for r in rows {
+        let cells = r["cells"]["compat"].as_object().unwrap();
+        assert_eq!(cells.len(), 6, "{cells:?}");
+        for (name, c) in cells {
+            assert!(c["gap_closed"].as_f64().unwrap().is_finite(), "{name}: {c}");
+        }
+        assert_eq!(r["separation"]["compat"].as_object().unwrap().len(), 3);
+    }
+    let md = std::fs::read_to_string(dir.path().join("scaling.md")).unwrap();
+    assert!(md.contains("| 25 | 1.25 | 1410, 0.800 |"), "{md}");
+    assert!(
+        stdout.contains("gap closed"),
+        "the table is printed: {stdout}"
+    );
+    for ext in ["svg", "png"] {
+        assert!(nonempty(
+            &dir.path().join(format!("fig_scaling_compat.{ext}"))
+        ));
+    }
+}
+
 fn nonempty(p: &Path) -> bool {
     std::fs::metadata(p).map(|m| m.len() > 0).unwrap_or(false)
 }
 
 #[test]
 fn bad_arguments_are_refused_with_a_clear_message() {
-    let cases: [(&[&str], &str); 4] = [
+    let cases: [(&[&str], &str); 8] = [
         (
             &["replicate", "--critic", "foo"],
             "unknown critic preset \"foo\" (expected one of: paper, compat)",
@@ -142,6 +213,10 @@ fn bad_arguments_are_refused_with_a_clear_message() {
             &["replicate", "--topology", "0-99", "--n", "4"],
             "edge 0-99 is invalid for 4 agents",
         ),
+        (&["replicate", "--n-sweep", "5,5"], "lists an N twice"),
+        (&["replicate", "--n-sweep", "5"], "at least two sizes"),
+        (&["replicate", "--n-sweep", "5,1"], "n = 1 is out of range"),
+        (&["replicate", "--step-rule", "fast"], "unknown step rule"),
     ];
     for (args, needle) in cases {
         let out = netmarl().args(args).output().unwrap();

@@ -57,6 +57,59 @@ pub enum ActorKind {
     Natural,
 }
 
+/// The number of agents the stepsize schedule was tuned at (the paper's Section V, N = 20).
+pub const STEP_RULE_REFERENCE_N: usize = 20;
+
+/// How the stepsizes scale with the number of agents (ARCHITECTURE.md, "Stepsizes across N").
+///
+/// With `kappa = max(1, N / 20)`, the ratio of N to the size the schedule was tuned at:
+///
+/// * the plant's joint input `B·a` sums N actuator gains, so one actor step moves the
+///   closed loop about `kappa` times further than at N = 20: `Scaled` divides the actor
+///   schedule by `kappa`;
+/// * the compatible critic's squared feature norm grows like N, so the TD iteration's
+///   gain `beta_w·||phi||^2` would start `kappa` times higher: `Scaled` shifts the critic
+///   schedule's offset to `t0·kappa^(1/x)`, which starts the gain where N = 20 starts it
+///   and never lets it exceed that, while the stepsize decays more slowly than `1/kappa`
+///   times the paper's.
+///
+/// Both are the identity up to N = 20, and both keep Assumption 6 (sums diverge, squares
+/// converge, the actor on the slower time scale).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StepRule {
+    /// Critic `(t + t0·kappa^(1/x_w))^-x_w`, actor `(t + t0)^-x_theta / kappa` (the default).
+    #[default]
+    Scaled,
+    /// The paper's `(t + t0)^-x` for both at every N.
+    Paper,
+}
+
+impl StepRule {
+    /// What a run spec or checkpoint stamp written before the rule existed meant.
+    pub fn legacy() -> Self {
+        Self::Paper
+    }
+
+    /// `kappa`: 1 under `Paper`, `max(1, n / 20)` under `Scaled`.
+    pub fn kappa(self, n: usize) -> f64 {
+        match self {
+            Self::Paper => 1.0,
+            Self::Scaled => (n as f64 / STEP_RULE_REFERENCE_N as f64).max(1.0),
+        }
+    }
+
+    /// The critic schedule's offset at `n` agents, for the configured `t0` and exponent.
+    pub fn critic_t0(self, n: usize, t0: f64, critic_exponent: f64) -> f64 {
+        t0 * self.kappa(n).powf(1.0 / critic_exponent)
+    }
+
+    /// The factor the actor schedule is multiplied by at `n` agents.
+    pub fn actor_factor(self, n: usize) -> f64 {
+        1.0 / self.kappa(n)
+    }
+}
+
 /// How an agent turns its neighbour set into consensus weights (computed locally).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -169,6 +222,7 @@ name_enum!(RewardSign, "reward sign", [RewardSign::Cost => "cost", RewardSign::P
 name_enum!(CriticPreset, "critic preset", [CriticPreset::Paper => "paper", CriticPreset::Compat => "compat"]);
 name_enum!(ActorKind, "actor", [ActorKind::Epg => "epg", ActorKind::Spg => "spg", ActorKind::Natural => "natural"]);
 name_enum!(WeightRule, "weight rule", [WeightRule::Uniform => "uniform", WeightRule::Metropolis => "metropolis"]);
+name_enum!(StepRule, "step rule", [StepRule::Scaled => "scaled", StepRule::Paper => "paper"]);
 
 impl FromStr for TopologySpec {
     type Err = ConfigError;
@@ -253,6 +307,10 @@ pub struct RunConfig {
     pub actor_exponent: f64,
     /// Projection box for theta: every coordinate is clipped to `[-theta_max, theta_max]`.
     pub theta_max: f64,
+    /// How the stepsizes scale with N. A spec written before the rule existed means
+    /// [`StepRule::Paper`]; [`RunConfig::default`] is [`StepRule::Scaled`].
+    #[serde(default = "StepRule::legacy")]
+    pub step_rule: StepRule,
 }
 
 impl Default for RunConfig {
@@ -273,6 +331,7 @@ impl Default for RunConfig {
             critic_exponent: 0.65,
             actor_exponent: 0.85,
             theta_max: 10.0,
+            step_rule: StepRule::Scaled,
         }
     }
 }
@@ -391,14 +450,19 @@ impl RunConfig {
         Ok(())
     }
 
-    /// Critic stepsize `beta_w(t) = (t + t0)^-critic_exponent`.
+    /// Critic stepsize `beta_w(t) = (t + t0')^-critic_exponent`, `t0'` from the step rule
+    /// (`t0` itself up to N = 20).
     pub fn beta_w(&self, t: u64) -> f64 {
-        (t as f64 + self.t0).powf(-self.critic_exponent)
+        let t0 = self
+            .step_rule
+            .critic_t0(self.n, self.t0, self.critic_exponent);
+        (t as f64 + t0).powf(-self.critic_exponent)
     }
 
-    /// Actor stepsize `beta_theta(t) = (t + t0)^-actor_exponent`.
+    /// Actor stepsize `beta_theta(t) = c (t + t0)^-actor_exponent`, `c` from the step rule
+    /// (1 up to N = 20).
     pub fn beta_theta(&self, t: u64) -> f64 {
-        (t as f64 + self.t0).powf(-self.actor_exponent)
+        self.step_rule.actor_factor(self.n) * (t as f64 + self.t0).powf(-self.actor_exponent)
     }
 }
 
@@ -467,5 +531,65 @@ mod tests {
         assert_eq!(c.beta_w(0), 1.0);
         assert!((c.beta_w(9) - 10f64.powf(-0.65)).abs() < 1e-15);
         assert!(c.beta_theta(100) < c.beta_w(100));
+    }
+
+    /// The step rule's values at several N: a change to the rule fails here.
+    #[test]
+    fn the_step_rule_is_the_paper_up_to_n_20_and_scales_beyond() {
+        let at = |n: usize, rule: StepRule| RunConfig {
+            n,
+            step_rule: rule,
+            ..RunConfig::default()
+        };
+        for n in [2, 5, 10, 20] {
+            let (s, p) = (at(n, StepRule::Scaled), at(n, StepRule::Paper));
+            for t in [0, 1, 999, 50_000] {
+                assert_eq!(
+                    s.beta_w(t).to_bits(),
+                    p.beta_w(t).to_bits(),
+                    "N = {n}, t = {t}"
+                );
+                assert_eq!(s.beta_theta(t).to_bits(), p.beta_theta(t).to_bits());
+            }
+        }
+        let close = |a: f64, b: f64| (a - b).abs() <= 1e-12 * b.abs();
+        for (n, kappa) in [(21, 1.05), (50, 2.5), (100, 5.0), (1000, 50.0)] {
+            let (s, p) = (at(n, StepRule::Scaled), at(n, StepRule::Paper));
+            assert!(close(StepRule::Scaled.kappa(n), kappa));
+            // The actor: the paper's schedule divided by kappa, at every t.
+            for t in [0, 10_000, 50_000] {
+                assert!(
+                    close(s.beta_theta(t), p.beta_theta(t) / kappa),
+                    "N = {n}, t = {t}"
+                );
+            }
+            // The critic starts kappa times lower, and decays more slowly than the
+            // paper's (its ratio to the paper's grows toward 1)...
+            assert!(close(s.beta_w(0), p.beta_w(0) / kappa), "N = {n}");
+            let ratio = |t| s.beta_w(t) / p.beta_w(t);
+            assert!(
+                ratio(10_000) > ratio(0) && ratio(50_000) > ratio(10_000) && ratio(50_000) < 1.0
+            );
+            // ... so its TD gain, beta_w times a squared feature norm ~ N, never exceeds
+            // the one the paper's schedule starts with at N = 20.
+            let start_gain = at(20, StepRule::Paper).beta_w(0) * 20.0;
+            for t in [0, 1, 100, 50_000] {
+                assert!(
+                    s.beta_w(t) * n as f64 <= start_gain * (1.0 + 1e-12),
+                    "N = {n}, t = {t}"
+                );
+            }
+        }
+        // Pinned values at N = 100 (t0 = 1000, exponents 0.65 / 0.85).
+        let s = at(100, StepRule::Scaled);
+        assert!(close(
+            StepRule::Scaled.critic_t0(100, 1000.0, 0.65),
+            1000.0 * 5f64.powf(1.0 / 0.65)
+        ));
+        assert!(close(s.beta_w(0), 1000f64.powf(-0.65) / 5.0));
+        assert!(close(s.beta_theta(0), 1000f64.powf(-0.85) / 5.0));
+        assert_eq!(StepRule::Paper.kappa(100), 1.0);
+        assert_eq!("paper".parse::<StepRule>().unwrap(), StepRule::Paper);
+        assert_eq!(StepRule::default(), StepRule::Scaled);
     }
 }

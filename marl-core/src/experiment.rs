@@ -460,3 +460,63 @@ pub fn summarize(
         presets,
     }
 }
+
+impl Summary {
+    /// The fraction of the `J(0) -> J*` gap that `row`'s mean final J closed: 1 is the
+    /// best linear policy, 0 is no better than `theta = 0`, negative is worse (NaN when
+    /// every seed diverged).
+    pub fn gap_closed(&self, row: &AlgorithmSummary) -> f64 {
+        (row.j_final_mean - self.j_zero_mean) / (self.j_star_mean - self.j_zero_mean)
+    }
+}
+
+/// `|mean_a - mean_b|` in units of the two rows' pooled seed-to-seed standard deviation
+/// `sqrt((std_a^2 + std_b^2) / 2)`: how far apart two algorithms ended, against the
+/// spread of either (0 when both are equal, infinite when they differ with no spread).
+pub fn separation(a: &AlgorithmSummary, b: &AlgorithmSummary) -> f64 {
+    let diff = (a.j_final_mean - b.j_final_mean).abs();
+    let pooled = ((a.j_final_std.powi(2) + b.j_final_std.powi(2)) / 2.0).sqrt();
+    if diff == 0.0 { 0.0 } else { diff / pooled }
+}
+
+#[cfg(test)]
+mod summary_tests {
+    use super::*;
+
+    fn row(mean: f64, std: f64) -> AlgorithmSummary {
+        AlgorithmSummary {
+            j_final_mean: mean,
+            j_final_std: std,
+            tail_reward_mean: mean,
+            tail_reward_std: std,
+            improved_fraction: 1.0,
+            diverged: 0,
+            disagreement_final: 0.0,
+            seeds: 4,
+            critic_dim: 109,
+        }
+    }
+
+    #[test]
+    fn the_gap_closed_runs_from_j_zero_to_j_star() {
+        let s = Summary {
+            config: ExperimentSpec::paper(RunConfig::default()),
+            seed: 1,
+            j_zero_mean: -2.0,
+            j_star_mean: -1.0,
+            presets: BTreeMap::new(),
+        };
+        assert_eq!(s.gap_closed(&row(-2.0, 0.1)), 0.0);
+        assert_eq!(s.gap_closed(&row(-1.0, 0.1)), 1.0);
+        assert!((s.gap_closed(&row(-1.2, 0.1)) - 0.8).abs() < 1e-12);
+        assert!(s.gap_closed(&row(-3.0, 0.1)) < 0.0);
+    }
+
+    #[test]
+    fn separation_is_in_pooled_standard_deviations() {
+        assert_eq!(separation(&row(-1.0, 0.2), &row(-1.0, 0.1)), 0.0);
+        let s = separation(&row(-1.0, 0.3), &row(-1.4, 0.4));
+        assert!((s - 0.4 / (0.125f64).sqrt()).abs() < 1e-12, "{s}");
+        assert!(separation(&row(-1.0, 0.0), &row(-1.1, 0.0)).is_infinite());
+    }
+}

@@ -31,7 +31,8 @@ pub use agent::{
 };
 pub use centralized::Centralized;
 pub use config::{
-    ActorKind, ConfigError, CriticPreset, MixRule, RewardSign, RunConfig, TopologySpec, WeightRule,
+    ActorKind, ConfigError, CriticPreset, MixRule, RewardSign, RunConfig, StepRule, TopologySpec,
+    WeightRule,
 };
 pub use model::Model;
 /// Re-exported so that runtimes use the same vector type.

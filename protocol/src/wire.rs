@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 /// Version of this contract; a message of another version is rejected.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 
 /// Timing of a run (all in milliseconds).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -18,6 +18,7 @@
 
 use std::path::{Path, PathBuf};
 
+use marl_core::StepRule;
 use protocol::RunSpec;
 use serde_json::Value;
 use thiserror::Error;
@@ -88,6 +89,24 @@ impl DataDir {
 /// What identifies a run's files: the run id and the algorithm's configuration.
 fn stamp(spec: &RunSpec) -> Value {
     serde_json::json!({ "run": spec.run, "config": spec.config })
+}
+
+/// A stamp with its step rule named by what it does at the run's N: a stamp written
+/// before the rule existed (no `step_rule`, which means the paper's schedule) matches a
+/// run whose rule gives the same stepsizes (every `scaled` run of N <= 20), and is
+/// refused where the stepsizes differ.
+fn canonical(stamp: &Value) -> Value {
+    let mut out = stamp.clone();
+    let parsed = stamp
+        .get("config")
+        .and_then(|c| serde_json::from_value::<marl_core::RunConfig>(c.clone()).ok());
+    if let (Some(mut cfg), Some(slot)) = (parsed, out.get_mut("config")) {
+        if cfg.step_rule.kappa(cfg.n) == StepRule::Paper.kappa(cfg.n) {
+            cfg.step_rule = StepRule::Paper;
+        }
+        *slot = serde_json::to_value(&cfg).expect("a config serialises");
+    }
+    out
 }
 
 /// The stamp file of `role` in `dir`.
@@ -194,7 +213,7 @@ fn settle(
             Err(e) => return Err(io(stamp_file)(e)),
         };
         match theirs {
-            Some(t) if t == ours => return Ok(()),
+            Some(t) if canonical(&t) == canonical(&ours) => return Ok(()),
             theirs => {
                 return Err(DataDirError::OtherRun {
                     dir: dir.to_owned(),
@@ -283,6 +302,32 @@ mod tests {
             n,
             seed,
             ..Default::default()
+        }
+    }
+
+    /// A stamp written before the step rule existed: the config without `step_rule`.
+    fn legacy_stamp(dir: &Path, spec: &RunSpec) {
+        let mut v = stamp(spec);
+        v["config"].as_object_mut().unwrap().remove("step_rule");
+        std::fs::write(stamp_path(dir, "plant"), serde_json::to_vec(&v).unwrap()).unwrap();
+    }
+
+    #[test]
+    fn a_stamp_without_a_step_rule_resumes_only_where_the_stepsizes_agree() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path().join("data");
+        for (n, resumes) in [(20, true), (21, false), (100, false)] {
+            claim(&d, "plant", &spec(n, 1), true).unwrap();
+            std::fs::write(d.join("plant.ckpt"), b"x").unwrap();
+            legacy_stamp(&d, &spec(n, 1));
+            let got = claim(&d, "plant", &spec(n, 1), false);
+            assert_eq!(got.is_ok(), resumes, "N = {n}: {got:?}");
+            if let Err(e) = got {
+                assert!(e.to_string().contains("step_rule"), "{e}");
+            }
+            let mut paper = spec(n, 1);
+            paper.config.step_rule = StepRule::Paper;
+            claim(&d, "plant", &paper, false).expect("the legacy stamp is the paper's rule");
         }
     }
 

@@ -12,12 +12,13 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use marl_core::config::{CriticPreset, RewardSign, RunConfig, TopologySpec, WeightRule};
+use marl_core::config::{CriticPreset, RewardSign, RunConfig, StepRule, TopologySpec, WeightRule};
 use marl_core::eval::{EvalSpec, SearchSpec};
 use marl_core::experiment::{self, BaselineRecord, ExperimentSpec, Job, RunRecord, Summary};
 use rayon::prelude::*;
 
 mod figures;
+mod sweep;
 
 /// Arguments of `netmarl replicate`. Defaults are the paper's Section V setup.
 #[derive(Debug, Args)]
@@ -43,6 +44,11 @@ pub struct ReplicateArgs {
     /// Number of agents.
     #[arg(long, default_value_t = 20)]
     n: usize,
+    /// Run the experiment at each of these N instead (`5,10,20,50,100`): every N's
+    /// results go to `<out>/n<N>/`, and `scaling.json`, `scaling.md` and one
+    /// `fig_scaling_<critic>` figure per critic compare them across N.
+    #[arg(long, value_delimiter = ',', conflicts_with = "n")]
+    n_sweep: Vec<usize>,
     /// Consensus weights: metropolis (the paper's doubly stochastic choice) or uniform.
     #[arg(long, default_value = "metropolis")]
     weights: WeightRule,
@@ -55,6 +61,9 @@ pub struct ReplicateArgs {
     /// Stepsize offset t0 in (t + t0)^-x; 1 is the paper's literal schedule.
     #[arg(long, default_value_t = 1000.0)]
     t0: f64,
+    /// How the stepsizes scale with N: scaled (÷ max(1, N/20), the default) or paper.
+    #[arg(long, default_value_t = StepRule::Scaled)]
+    step_rule: StepRule,
     /// Plant coefficient phi.
     #[arg(long, default_value_t = 0.9)]
     phi: f64,
@@ -67,16 +76,27 @@ pub struct ReplicateArgs {
 }
 
 impl ReplicateArgs {
-    fn spec(&self) -> Result<ExperimentSpec> {
+    /// The worker pool (`--threads`, default every core).
+    fn pool(&self) -> Result<rayon::ThreadPool> {
+        let mut b = rayon::ThreadPoolBuilder::new();
+        if let Some(t) = self.threads {
+            b = b.num_threads(t);
+        }
+        b.build().context("cannot start worker threads")
+    }
+
+    /// The experiment these flags describe at `n` agents, validated.
+    fn spec(&self, n: usize) -> Result<ExperimentSpec> {
         let base = RunConfig {
             seed: self.seed,
-            n: self.n,
+            n,
             phi: self.phi,
             sigma: self.sigma,
             reward: self.reward,
             weights: self.weights,
             topology: self.topology.clone(),
             t0: self.t0,
+            step_rule: self.step_rule,
             ..RunConfig::default()
         };
         base.validate().context("invalid run configuration")?;
@@ -124,35 +144,45 @@ enum Done {
     Run(Box<RunRecord>),
 }
 
-/// Runs the experiment.
+/// Runs the experiment (or, with `--n-sweep`, one experiment per N).
 pub fn run(args: ReplicateArgs) -> Result<ExitCode> {
-    let spec = args.spec()?;
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    if !args.n_sweep.is_empty() {
+        return sweep::run(&args);
+    }
+    let spec = args.spec(args.n)?;
     let cancelled = cancel_on_ctrl_c()?;
-    let jobs = experiment::jobs(&spec);
-    print_header(&spec, &jobs, &args.out);
-    let pool = {
-        let mut b = rayon::ThreadPoolBuilder::new();
-        if let Some(t) = args.threads {
-            b = b.num_threads(t);
-        }
-        b.build().context("cannot start worker threads")?
-    };
+    let pool = args.pool()?;
+    Ok(match run_experiment(&pool, &spec, &args.out, &cancelled)? {
+        Some(_) => ExitCode::SUCCESS,
+        None => ExitCode::from(130),
+    })
+}
+
+/// Runs the jobs of `spec` on `pool` and writes their results into `out`; `None` (and
+/// nothing written) when an interrupt cut a job short.
+fn run_experiment(
+    pool: &rayon::ThreadPool,
+    spec: &ExperimentSpec,
+    out: &Path,
+    cancelled: &AtomicBool,
+) -> Result<Option<Summary>> {
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let jobs = experiment::jobs(spec);
+    print_header(spec, &jobs, out);
     let started = Instant::now();
-    let results = pool.install(|| Progress::new(&spec, &jobs, started).run_all(&jobs, &cancelled));
+    let results = pool.install(|| Progress::new(spec, &jobs, started).run_all(&jobs, cancelled));
     let wall = started.elapsed();
     if cancelled.load(Ordering::SeqCst) || results.iter().any(Option::is_none) {
         let done = results.iter().filter(|r| r.is_some()).count();
         eprintln!(
-            "interrupted after {:.1} s: {done} of {} jobs finished; nothing written",
+            "interrupted after {:.1} s: {done} of {} jobs finished; nothing written for {}",
             wall.as_secs_f64(),
-            jobs.len()
+            jobs.len(),
+            out.display()
         );
-        return Ok(ExitCode::from(130));
+        return Ok(None);
     }
-    write_results(&args.out, &spec, results, wall.as_secs_f64())?;
-    Ok(ExitCode::SUCCESS)
+    write_results(out, spec, results, wall.as_secs_f64()).map(Some)
 }
 
 /// The first Ctrl-C asks every run to stop after its current chunk; a second one exits.
@@ -182,7 +212,7 @@ fn learn_jobs(jobs: &[Job]) -> u64 {
 fn print_header(spec: &ExperimentSpec, jobs: &[Job], out: &Path) {
     let critics: Vec<String> = spec.critics.iter().map(|c| c.to_string()).collect();
     println!(
-        "netmarl replicate: seed {} (seeds {}..{}), N = {}, {} steps, critics {}, reward {}, weights {}, topology {}, t0 = {}",
+        "netmarl replicate: seed {} (seeds {}..{}), N = {}, {} steps, critics {}, reward {}, weights {}, topology {}, t0 = {}, {}",
         spec.base.seed,
         spec.base.seed,
         spec.base.seed + spec.seeds - 1,
@@ -193,6 +223,7 @@ fn print_header(spec: &ExperimentSpec, jobs: &[Job], out: &Path) {
         spec.base.weights,
         spec.base.topology,
         spec.base.t0,
+        step_rule_text(&spec.base),
     );
     println!(
         "{} learning runs + {} baseline searches -> {}",
@@ -200,6 +231,16 @@ fn print_header(spec: &ExperimentSpec, jobs: &[Job], out: &Path) {
         spec.seeds,
         out.display()
     );
+}
+
+/// The rule and what it does at the run's N: ``step rule `scaled` (critic offset 11894, actor x0.200)``.
+pub fn step_rule_text(c: &RunConfig) -> String {
+    let r = c.step_rule;
+    format!(
+        "step rule `{r}` (critic offset {:.0}, actor x{:.3})",
+        r.critic_t0(c.n, c.t0, c.critic_exponent),
+        r.actor_factor(c.n)
+    )
 }
 
 /// The progress bar, or one log line per finished job when there is no terminal.
@@ -314,7 +355,7 @@ fn write_results(
     spec: &ExperimentSpec,
     results: Vec<Option<Done>>,
     wall_s: f64,
-) -> Result<()> {
+) -> Result<Summary> {
     let (mut baselines, mut runs) = (Vec::new(), Vec::new());
     for r in results.into_iter().flatten() {
         match r {
@@ -337,7 +378,7 @@ fn write_results(
         figures.len(),
         out.display()
     );
-    Ok(())
+    Ok(summary)
 }
 
 /// Writes JSON through a temporary file and a rename, so a crash never leaves half a file.
@@ -362,7 +403,7 @@ pub fn table(s: &Summary, wall_s: f64) -> String {
     let mut out = String::new();
     let _ = writeln!(
         out,
-        "## netmarl replicate — seed {}, {} seeds × {} steps, N = {}, reward `{}`, weights `{}`, topology `{}`, t0 = {}\n",
+        "## netmarl replicate — seed {}, {} seeds × {} steps, N = {}, reward `{}`, weights `{}`, topology `{}`, t0 = {}, {}\n",
         s.seed,
         c.seeds,
         c.steps,
@@ -370,7 +411,8 @@ pub fn table(s: &Summary, wall_s: f64) -> String {
         c.base.reward,
         c.base.weights,
         c.base.topology,
-        c.base.t0
+        c.base.t0,
+        step_rule_text(&c.base)
     );
     let _ = writeln!(
         out,

@@ -170,6 +170,12 @@ fn banner(args: &UpArgs, spec: &RunSpec, l: &Layout) {
             "embedded"
         },
     );
+    if c.step_rule.kappa(c.n) != 1.0 {
+        println!(
+            "  stepsizes: {} (ARCHITECTURE.md, \"Stepsizes across N\")",
+            crate::replicate::step_rule_text(c)
+        );
+    }
     if let Some(dir) = &l.keys {
         println!(
             "  secure: QUIC with mutual TLS + user/password + default-deny ACL, fresh keys every start in {}",

@@ -30,7 +30,7 @@ pub(super) fn draw_lines<DB: DrawingBackend>(
     let Some(mut y) = padded_range(samples.iter().flat_map(|s| [s.1, s.2])) else {
         return root.present();
     };
-    let x = (0.0, fig.x_max);
+    let x = fig.x;
     let labels = fig
         .lines
         .iter()
@@ -49,7 +49,7 @@ pub(super) fn draw_lines<DB: DrawingBackend>(
         .build_cartesian_2d(x.0..x.1, y.0..y.1)?;
     chart
         .configure_mesh()
-        .x_desc("learning step")
+        .x_desc(fig.x_desc.as_str())
         .y_desc(fig.y_desc.as_str())
         .label_style((FONT, 13))
         .axis_desc_style((FONT, 15))
@@ -118,6 +118,16 @@ fn draw_curves<'a, DB: DrawingBackend + 'a>(
                 };
                 EmptyElement::at((lx, ly)) + swatch + PathElement::new(vec![(0, 0), (22, 0)], style)
             });
+    }
+    if fig.markers {
+        for line in &fig.lines {
+            let dot = line.color.filled();
+            chart.draw_series(
+                line.points
+                    .iter()
+                    .map(|&p| Circle::new(p, 3 + line.width, dot)),
+            )?;
+        }
     }
     for note in &fig.notes {
         let swatch = note.swatch;

@@ -27,7 +27,9 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use anyhow::{Context, Result, anyhow, bail};
-use marl_core::ActorKind;
+use marl_core::{ActorKind, CriticPreset};
+
+use super::sweep::Scaling;
 use marl_core::experiment::{RunRecord, Summary};
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -94,6 +96,28 @@ pub fn write_figures(out: &Path, summary: &Summary, runs: &[RunRecord]) -> Resul
     Ok(written)
 }
 
+/// Writes `fig_scaling_<critic>` (SVG and PNG) for every critic of the sweep; returns
+/// the paths written.
+pub fn write_scaling_figures(out: &Path, scaling: &Scaling) -> Result<Vec<PathBuf>> {
+    ensure_font()?;
+    let critics: Vec<CriticPreset> = scaling
+        .rows
+        .first()
+        .map(|r| r.cells.keys().copied().collect())
+        .unwrap_or_default();
+    let mut written = Vec::new();
+    for critic in critics {
+        if let Some(fig) = model::scaling_figure(scaling, critic) {
+            written.extend(render(
+                out,
+                &format!("fig_scaling_{critic}"),
+                &Figure::Lines(fig),
+            )?);
+        }
+    }
+    Ok(written)
+}
+
 /// Registers DejaVu Sans as plotters' `sans-serif` font, once per process.
 fn ensure_font() -> Result<()> {
     static REGISTERED: OnceLock<bool> = OnceLock::new();
@@ -146,8 +170,8 @@ impl Figure {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use marl_core::RunConfig;
     use marl_core::experiment::{BaselineRecord, ExperimentSpec, Scheme, algorithms, summarize};
-    use marl_core::{CriticPreset, RunConfig};
 
     /// Points per curve, as the experiment runner produces them.
     fn curve_len(spec: &ExperimentSpec) -> usize {

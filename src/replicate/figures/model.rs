@@ -10,6 +10,7 @@ use plotters::style::{BLACK, Color, RGBAColor, RGBColor};
 
 use super::BAND_ALPHA;
 use super::layout::{bucket, fmt_num, step_of};
+use crate::replicate::sweep::{Row, Scaling};
 
 /// Networked runs: a blue.
 pub(super) const NETWORKED_COLOR: RGBColor = RGBColor(31, 119, 180);
@@ -56,14 +57,18 @@ pub(super) struct Note {
     pub(super) swatch: Option<RGBAColor>,
 }
 
-/// Curves against the learning step (Fig. 1a, 1b, 1c).
+/// Curves against the learning step (Fig. 1a, 1b, 1c) or against N (the sweep's figure).
 pub(super) struct LineFigure {
     /// Caption.
     pub(super) title: String,
+    /// X axis description.
+    pub(super) x_desc: String,
     /// Y axis description.
     pub(super) y_desc: String,
-    /// Last learning step (x range is `0..x_max`).
-    pub(super) x_max: f64,
+    /// The x range.
+    pub(super) x: (f64, f64),
+    /// Whether every point is marked with a dot (few points, as in the sweep).
+    pub(super) markers: bool,
     /// The curves, drawn in order.
     pub(super) lines: Vec<Line>,
     /// Extra legend entries after the curves.
@@ -221,7 +226,9 @@ pub(super) fn reward_figure(
             setup_text(summary)
         ),
         y_desc: "globally averaged reward (1/N)·Σ_i r_i".to_owned(),
-        x_max: steps.max(1) as f64,
+        x_desc: "learning step".into(),
+        x: (0.0, steps.max(1) as f64),
+        markers: false,
         lines,
         notes,
     })
@@ -302,7 +309,9 @@ pub(super) fn q_figure(
             summary.seed, summary.config.base.reward, summary.config.base.n
         ),
         y_desc: "Q(s*, a*) estimate".to_owned(),
-        x_max: summary.config.steps.max(1) as f64,
+        x_desc: "learning step".into(),
+        x: (0.0, summary.config.steps.max(1) as f64),
+        markers: false,
         lines,
         notes,
     })
@@ -498,4 +507,87 @@ pub(super) fn plural(n: usize, what: &str) -> String {
     } else {
         format!("{n} {what}s")
     }
+}
+
+/// `fig_scaling_<critic>`: every algorithm's mean final J (±1 std band) against N, with
+/// `J(θ=0)` and the best linear `J*` at each N. Networked algorithms are drawn solid and
+/// wide, centralized ones thin; one colour per actor.
+pub(super) fn scaling_figure(scaling: &Scaling, critic: CriticPreset) -> Option<LineFigure> {
+    let rows: Vec<&Row> = scaling
+        .rows
+        .iter()
+        .filter(|r| r.cells.contains_key(&critic))
+        .collect();
+    if rows.len() < 2 {
+        return None;
+    }
+    let mut lines = Vec::new();
+    for (actor, color) in [("epg", 0), ("natural", 2), ("spg", 3)] {
+        for (scheme, width) in [("networked", 3), ("centralized", 1)] {
+            let name = format!("{scheme}-{actor}");
+            let pts: Vec<(f64, f64, f64)> = rows
+                .iter()
+                .filter_map(|r| {
+                    let c = r.cells.get(&critic)?.get(&name)?;
+                    c.j_final_mean.is_finite().then_some((
+                        r.n as f64,
+                        c.j_final_mean,
+                        c.j_final_std.max(0.0),
+                    ))
+                })
+                .collect();
+            if pts.is_empty() {
+                continue;
+            }
+            lines.push(Line {
+                label: short_name(&name),
+                color: AGENT_PALETTE[color],
+                width,
+                points: pts.iter().map(|&(n, m, _)| (n, m)).collect(),
+                band: (width > 1).then(|| pts.iter().map(|&(n, m, s)| (n, m - s, m + s)).collect()),
+            });
+        }
+    }
+    for (label, color, pick) in [
+        ("J(θ=0)", RGBColor(110, 110, 110), 0),
+        ("best linear J*", RGBColor(0, 0, 0), 1),
+    ] {
+        let points = rows
+            .iter()
+            .map(|r| {
+                (
+                    r.n as f64,
+                    if pick == 0 {
+                        r.j_zero_mean
+                    } else {
+                        r.j_star_mean
+                    },
+                )
+            })
+            .filter(|p| p.1.is_finite())
+            .collect();
+        lines.push(Line {
+            label: label.to_owned(),
+            color,
+            width: 1,
+            points,
+            band: None,
+        });
+    }
+    let last = rows.last().map(|r| r.n).unwrap_or(1) as f64;
+    Some(LineFigure {
+        title: format!(
+            "final J(θ) against N, {critic} critic, {} seeds × {} steps, step rule {}",
+            scaling.seeds, scaling.steps, scaling.step_rule
+        ),
+        x_desc: "number of agents N".into(),
+        y_desc: "J(θ) of the final policy (mean over seeds)".into(),
+        x: (0.0, last * 1.05),
+        markers: true,
+        lines,
+        notes: vec![Note {
+            text: "shaded: networked, mean ± 1 std across seeds".to_owned(),
+            swatch: Some(RGBColor(120, 120, 120).mix(BAND_ALPHA + 0.1)),
+        }],
+    })
 }
