@@ -149,8 +149,9 @@ impl Executor<Command> for AgentExec {
                     .zenoh("publish telemetry")?;
             }
             Command::Checkpoint { round, snapshot } => {
+                // In order: a killed agent loses fewer than two checkpoint intervals.
                 self.writer
-                    .submit(round, &*snapshot)
+                    .submit_in_order(round, &*snapshot)
                     .map_err(RuntimeError::from)?;
             }
             Command::DeclareReady => {

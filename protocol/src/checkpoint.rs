@@ -195,18 +195,30 @@ impl Writer {
         Ok(())
     }
 
+    /// As [`submit`](Writer::submit), but first waits until the previous checkpoint is
+    /// on disk, so none is ever replaced unwritten and durability lags by at most one
+    /// checkpoint: a kill loses fewer than two intervals of rounds whatever the disk
+    /// does. For a loop that may wait on the disk once in a while (an agent); a loop on
+    /// a clock (the plant) uses `submit`.
+    pub fn submit_in_order<T: Serialize>(
+        &self,
+        round: u64,
+        body: &T,
+    ) -> Result<(), CheckpointError> {
+        let ck = encode(&self.format, round, body);
+        let mut slot = self.shared.wait_idle();
+        if let Some(e) = slot.error.take() {
+            return Err(e);
+        }
+        slot.next = Some(ck);
+        self.shared.changed.notify_all();
+        Ok(())
+    }
+
     /// Waits until every queued checkpoint is on disk (a daemon's last one, before it
     /// exits); fails with the error of a write not yet reported.
     pub fn flush(&self) -> Result<(), CheckpointError> {
-        let mut slot = self.shared.lock();
-        while slot.error.is_none() && (slot.writing || slot.next.is_some()) {
-            slot = self
-                .shared
-                .changed
-                .wait(slot)
-                .unwrap_or_else(PoisonError::into_inner);
-        }
-        slot.error.take().map_or(Ok(()), Err)
+        self.shared.wait_idle().error.take().map_or(Ok(()), Err)
     }
 
     /// The newest round on disk, and how many checkpoints were replaced unwritten.
@@ -231,6 +243,18 @@ impl Drop for Writer {
 impl Shared {
     fn lock(&self) -> MutexGuard<'_, Slot> {
         self.slot.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    /// The slot once nothing waits and nothing is being written, or a write failed.
+    fn wait_idle(&self) -> MutexGuard<'_, Slot> {
+        let mut slot = self.lock();
+        while slot.error.is_none() && (slot.writing || slot.next.is_some()) {
+            slot = self
+                .changed
+                .wait(slot)
+                .unwrap_or_else(PoisonError::into_inner);
+        }
+        slot
     }
 
     fn run(&self, path: &Path) {
@@ -429,6 +453,26 @@ mod tests {
         w.submit(51, &vec![1.0]).unwrap();
         drop(w);
         assert_eq!(newest_round(&p), 51);
+    }
+
+    #[test]
+    fn in_order_submits_never_replace_a_checkpoint_unwritten() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("o.ckpt");
+        let w = Writer::spawn(p.clone(), "x").unwrap();
+        for round in 1..=30u64 {
+            w.submit_in_order(round, &vec![round as f64; 256]).unwrap();
+            // When the submit of `round` returns, `round - 1` is on disk.
+            let (written, superseded) = w.progress();
+            assert!(
+                written >= Some(round - 1).filter(|&r| r > 0),
+                "round {round}: {written:?}"
+            );
+            assert_eq!(superseded, 0);
+        }
+        w.flush().unwrap();
+        assert_eq!(w.progress(), (Some(30), 0));
+        assert_eq!(newest_round(&p), 30);
     }
 
     #[test]
