@@ -194,6 +194,34 @@ fn replicate_n_sweep_writes_every_size_and_the_scaling_files() {
             &dir.path().join(format!("fig_scaling_compat.{ext}"))
         ));
     }
+    // Run again with one more size: the finished sizes are reused, the new one runs.
+    let again = netmarl()
+        .args([
+            "replicate",
+            "--quick",
+            "--seeds",
+            "2",
+            "--steps",
+            "300",
+            "--critic",
+            "compat",
+            "--n-sweep",
+            "25,4,8",
+            "--out",
+        ])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&again.stdout);
+    assert!(again.status.success(), "{stdout}");
+    assert_eq!(stdout.matches("reusing").count(), 2, "{stdout}");
+    let rerun: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("scaling.json")).unwrap()).unwrap();
+    assert_eq!(rerun["rows"].as_array().unwrap().len(), 3);
+    assert_eq!(
+        rerun["rows"][0], scaling["rows"][0],
+        "a reused size reports the same row"
+    );
 }
 
 fn nonempty(p: &Path) -> bool {

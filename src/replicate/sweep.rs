@@ -3,12 +3,13 @@
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
+use std::path::Path;
 use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use marl_core::CriticPreset;
-use marl_core::experiment::{self, Summary};
+use marl_core::experiment::{self, ExperimentSpec, Summary};
 use serde::{Deserialize, Serialize};
 
 use super::{ReplicateArgs, cancel_on_ctrl_c, figures, run_experiment, write_json};
@@ -134,6 +135,14 @@ fn check_sizes(sizes: &[usize]) -> Result<Vec<usize>> {
     Ok(sorted)
 }
 
+/// The summary in `out` when it is the finished experiment of exactly `spec` (a sweep
+/// interrupted or killed after some sizes resumes from them; anything else is rerun).
+fn finished(out: &Path, spec: &ExperimentSpec) -> Option<Summary> {
+    let bytes = std::fs::read(out.join("summary.json")).ok()?;
+    let summary: Summary = serde_json::from_slice(&bytes).ok()?;
+    (summary.config == *spec).then_some(summary)
+}
+
 /// Runs the sweep.
 pub fn run(args: &ReplicateArgs) -> Result<ExitCode> {
     let sizes = check_sizes(&args.n_sweep)?;
@@ -157,11 +166,19 @@ pub fn run(args: &ReplicateArgs) -> Result<ExitCode> {
             started.elapsed().as_secs_f64()
         );
         let out = args.out.join(format!("n{}", spec.base.n));
+        if let Some(summary) = finished(&out, spec) {
+            println!(
+                "reusing {}: it holds this N's finished experiment with the same spec",
+                out.display()
+            );
+            rows.push(Row::of(&summary));
+            continue;
+        }
         match run_experiment(&pool, spec, &out, &cancelled)? {
             Some(summary) => rows.push(Row::of(&summary)),
             None => {
                 eprintln!(
-                    "sweep interrupted at N = {}: the finished sizes' directories are kept, no scaling files written",
+                    "sweep interrupted at N = {}: the finished sizes are kept; the same command again resumes from them",
                     spec.base.n
                 );
                 return Ok(ExitCode::from(130));

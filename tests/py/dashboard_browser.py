@@ -174,20 +174,25 @@ def lossy_from(edges, k, n):
     return edges if flagged == set(range(n)) - {k} else None
 
 
-def browser_check(base, n, shot):
+def headless_chromium(size="1400,1600"):
+    """Debian's chromium through chromium-driver, headless (scripts/setup.sh installs both)."""
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
     opts = webdriver.ChromeOptions()
     for a in ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
-              "--window-size=1400,1600"]:
+              f"--window-size={size}"]:
         opts.add_argument(a)
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
     driver_bin = shutil.which("chromedriver")
     if not chromium or not driver_bin:
         raise SystemExit("FAIL: chromium / chromedriver not found: run ./scripts/setup.sh as root")
     opts.binary_location = chromium
-    driver = webdriver.Chrome(service=Service(driver_bin), options=opts)
+    return webdriver.Chrome(service=Service(driver_bin), options=opts)
+
+
+def browser_check(base, n, shot):
+    driver = headless_chromium()
     try:
         driver.get(base + "/")
         plots = ["plot-reward", "plot-disagreement", "plot-q", "plot-rps"]
