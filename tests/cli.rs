@@ -218,6 +218,7 @@ fn replicate_n_sweep_writes_every_size_and_the_scaling_files() {
     let rerun: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.path().join("scaling.json")).unwrap()).unwrap();
     assert_eq!(rerun["rows"].as_array().unwrap().len(), 3);
+    assert_eq!(rerun["reused"], serde_json::json!([4, 25]));
     assert_eq!(
         rerun["rows"][0], scaling["rows"][0],
         "a reused size reports the same row"

@@ -65,8 +65,11 @@ pub struct Scaling {
     pub step_rule: String,
     /// One row per N, in the order run.
     pub rows: Vec<Row>,
-    /// Wall time of the whole sweep, seconds.
+    /// Wall time of this invocation, seconds (the sizes in `reused` cost nothing here).
     pub wall_s: f64,
+    /// The sizes taken from an earlier, finished run instead of run again.
+    #[serde(default)]
+    pub reused: Vec<usize>,
 }
 
 impl Row {
@@ -157,6 +160,7 @@ pub fn run(args: &ReplicateArgs) -> Result<ExitCode> {
     let pool = args.pool()?;
     let started = Instant::now();
     let mut rows = Vec::new();
+    let mut reused = Vec::new();
     for (k, spec) in specs.iter().enumerate() {
         println!(
             "\n== sweep {}/{}: N = {} ({:.0} s so far)",
@@ -172,6 +176,7 @@ pub fn run(args: &ReplicateArgs) -> Result<ExitCode> {
                 out.display()
             );
             rows.push(Row::of(&summary));
+            reused.push(spec.base.n);
             continue;
         }
         match run_experiment(&pool, spec, &out, &cancelled)? {
@@ -192,6 +197,7 @@ pub fn run(args: &ReplicateArgs) -> Result<ExitCode> {
         step_rule: first.base.step_rule.to_string(),
         rows,
         wall_s: started.elapsed().as_secs_f64(),
+        reused,
     };
     write_json(&args.out.join("scaling.json"), &scaling)?;
     let md = markdown(&scaling);
@@ -211,11 +217,7 @@ pub fn run(args: &ReplicateArgs) -> Result<ExitCode> {
 /// networked-vs-centralized separations.
 pub fn markdown(s: &Scaling) -> String {
     let mut out = String::new();
-    let _ = writeln!(
-        out,
-        "## netmarl replicate --n-sweep — {} seeds × {} steps per N, step rule `{}`, wall time {:.0} s\n",
-        s.seeds, s.steps, s.step_rule, s.wall_s
-    );
+    out.push_str(&header(s));
     let critics: Vec<CriticPreset> = s
         .rows
         .first()
@@ -256,32 +258,60 @@ pub fn markdown(s: &Scaling) -> String {
                 );
             }
         }
-        let actors: Vec<String> = s
-            .rows
-            .first()
-            .and_then(|r| r.separation.get(critic))
-            .map(|m| m.keys().cloned().collect())
-            .unwrap_or_default();
-        let _ = writeln!(
-            out,
-            "\n|networked − centralized| mean final J, in units of their pooled seed-to-seed std:\n"
-        );
-        let _ = writeln!(out, "| N | {} |", actors.join(" | "));
-        let _ = writeln!(out, "|---|{}", "---|".repeat(actors.len()));
-        for r in &s.rows {
-            let sep = r.separation.get(critic);
-            let cols: Vec<String> = actors
-                .iter()
-                .map(|a| match sep.and_then(|m| m.get(a)) {
-                    Some(v) => format!("{v:.2} σ"),
-                    None => "n/a".into(),
-                })
-                .collect();
-            let _ = writeln!(out, "| {} | {} |", r.n, cols.join(" | "));
-        }
+        separation_table(&mut out, s, *critic);
         let _ = writeln!(out);
     }
     out
+}
+
+/// The first line of `scaling.md`.
+fn header(s: &Scaling) -> String {
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "## netmarl replicate --n-sweep — {} seeds × {} steps per N, step rule `{}`, wall time {:.0} s{}\n",
+        s.seeds,
+        s.steps,
+        s.step_rule,
+        s.wall_s,
+        if s.reused.is_empty() {
+            String::new()
+        } else {
+            let ns: Vec<String> = s.reused.iter().map(|n| n.to_string()).collect();
+            format!(
+                " (N = {} reused from an earlier run: each n<N>/table.md has its own wall time)",
+                ns.join(", ")
+            )
+        }
+    );
+    out
+}
+
+/// The networked-vs-centralized separations of `critic`, one line per N.
+fn separation_table(out: &mut String, s: &Scaling, critic: CriticPreset) {
+    let actors: Vec<String> = s
+        .rows
+        .first()
+        .and_then(|r| r.separation.get(&critic))
+        .map(|m| m.keys().cloned().collect())
+        .unwrap_or_default();
+    let _ = writeln!(
+        out,
+        "\n|networked − centralized| mean final J, in units of their pooled seed-to-seed std:\n"
+    );
+    let _ = writeln!(out, "| N | {} |", actors.join(" | "));
+    let _ = writeln!(out, "|---|{}", "---|".repeat(actors.len()));
+    for r in &s.rows {
+        let sep = r.separation.get(&critic);
+        let cols: Vec<String> = actors
+            .iter()
+            .map(|a| match sep.and_then(|m| m.get(a)) {
+                Some(v) => format!("{v:.2} σ"),
+                None => "n/a".into(),
+            })
+            .collect();
+        let _ = writeln!(out, "| {} | {} |", r.n, cols.join(" | "));
+    }
 }
 
 #[cfg(test)]
