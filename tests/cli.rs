@@ -129,29 +129,7 @@ fn replicate_writes_the_summary_the_table_and_every_figure() {
 #[test]
 fn replicate_n_sweep_writes_every_size_and_the_scaling_files() {
     let dir = tempfile::tempdir().unwrap();
-    let out = netmarl()
-        .args([
-            "replicate",
-            "--quick",
-            "--seeds",
-            "2",
-            "--steps",
-            "300",
-            "--critic",
-            "compat",
-            "--n-sweep",
-            "25,4",
-            "--out",
-        ])
-        .arg(dir.path())
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "stdout: {stdout}\nstderr: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let stdout = quick_sweep(dir.path(), "25,4");
     for n in [4, 25] {
         let sub = dir.path().join(format!("n{n}"));
         let summary: serde_json::Value =
@@ -195,25 +173,7 @@ fn replicate_n_sweep_writes_every_size_and_the_scaling_files() {
         ));
     }
     // Run again with one more size: the finished sizes are reused, the new one runs.
-    let again = netmarl()
-        .args([
-            "replicate",
-            "--quick",
-            "--seeds",
-            "2",
-            "--steps",
-            "300",
-            "--critic",
-            "compat",
-            "--n-sweep",
-            "25,4,8",
-            "--out",
-        ])
-        .arg(dir.path())
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&again.stdout);
-    assert!(again.status.success(), "{stdout}");
+    let stdout = quick_sweep(dir.path(), "25,4,8");
     assert_eq!(stdout.matches("reusing").count(), 2, "{stdout}");
     let rerun: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.path().join("scaling.json")).unwrap()).unwrap();
@@ -223,6 +183,24 @@ fn replicate_n_sweep_writes_every_size_and_the_scaling_files() {
         rerun["rows"][0], scaling["rows"][0],
         "a reused size reports the same row"
     );
+}
+
+/// `replicate --quick --seeds 2 --steps 300 --critic compat --n-sweep <sizes>` into
+/// `out`; asserts it succeeded and returns its stdout.
+fn quick_sweep(out: &Path, sizes: &str) -> String {
+    let run = netmarl()
+        .args(["replicate", "--quick", "--seeds", "2", "--steps", "300"])
+        .args(["--critic", "compat", "--n-sweep", sizes, "--out"])
+        .arg(out)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&run.stdout).into_owned();
+    assert!(
+        run.status.success(),
+        "stdout: {stdout}\nstderr: {}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    stdout
 }
 
 fn nonempty(p: &Path) -> bool {

@@ -548,22 +548,15 @@ pub(super) fn scaling_figure(scaling: &Scaling, critic: CriticPreset) -> Option<
             });
         }
     }
-    for (label, color, pick) in [
-        ("J(θ=0)", RGBColor(110, 110, 110), 0),
-        ("best linear J*", RGBColor(0, 0, 0), 1),
-    ] {
+    type Value = fn(&Row) -> f64;
+    let references: [(&str, RGBColor, Value); 2] = [
+        ("J(θ=0)", RGBColor(110, 110, 110), |r| r.j_zero_mean),
+        ("best linear J*", RGBColor(0, 0, 0), |r| r.j_star_mean),
+    ];
+    for (label, color, value) in references {
         let points = rows
             .iter()
-            .map(|r| {
-                (
-                    r.n as f64,
-                    if pick == 0 {
-                        r.j_zero_mean
-                    } else {
-                        r.j_star_mean
-                    },
-                )
-            })
+            .map(|r| (r.n as f64, value(r)))
             .filter(|p| p.1.is_finite())
             .collect();
         lines.push(Line {
