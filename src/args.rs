@@ -138,8 +138,9 @@ pub struct SpecArgs {
     /// Projection box of θ: every coordinate is clipped to [-theta_max, theta_max].
     #[arg(long, default_value_t = RunConfig::default().theta_max)]
     theta_max: f64,
-    /// How the stepsizes scale with N: `scaled` divides both schedules by max(1, N/20)
-    /// (the same as `paper` up to N = 20); `paper` keeps the paper's schedule at every N.
+    /// How the stepsizes scale with N, with κ = max(1, N/20): `scaled` divides the actor's
+    /// schedule by κ and shifts the critic's offset to t0·κ^(1/x), so both start κ times
+    /// lower (the same as `paper` up to N = 20); `paper` keeps the paper's schedule at every N.
     #[arg(long, default_value_t = RunConfig::default().step_rule)]
     step_rule: StepRule,
     /// Longest wait for a neighbour's gossip per round, ms.

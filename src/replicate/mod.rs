@@ -61,7 +61,8 @@ pub struct ReplicateArgs {
     /// Stepsize offset t0 in (t + t0)^-x; 1 is the paper's literal schedule.
     #[arg(long, default_value_t = 1000.0)]
     t0: f64,
-    /// How the stepsizes scale with N: scaled (÷ max(1, N/20), the default) or paper.
+    /// How the stepsizes scale with N: scaled (the default: actor ÷ κ, critic offset
+    /// t0·κ^(1/x), κ = max(1, N/20)) or paper.
     #[arg(long, default_value_t = StepRule::Scaled)]
     step_rule: StepRule,
     /// Plant coefficient phi.
