@@ -264,27 +264,21 @@ pub fn markdown(s: &Scaling) -> String {
     out
 }
 
-/// The first line of `scaling.md`.
+/// The first line of `scaling.md`, naming the sizes a resumed sweep reused.
 fn header(s: &Scaling) -> String {
-    let mut out = String::new();
-    let _ = writeln!(
-        out,
-        "## netmarl replicate --n-sweep — {} seeds × {} steps per N, step rule `{}`, wall time {:.0} s{}\n",
-        s.seeds,
-        s.steps,
-        s.step_rule,
-        s.wall_s,
-        if s.reused.is_empty() {
-            String::new()
-        } else {
-            let ns: Vec<String> = s.reused.iter().map(|n| n.to_string()).collect();
-            format!(
-                " (N = {} reused from an earlier run: each n<N>/table.md has its own wall time)",
-                ns.join(", ")
-            )
-        }
-    );
-    out
+    let reused = if s.reused.is_empty() {
+        String::new()
+    } else {
+        let ns: Vec<String> = s.reused.iter().map(usize::to_string).collect();
+        format!(
+            " (N = {} reused from an earlier run: each n<N>/table.md has its own wall time)",
+            ns.join(", ")
+        )
+    };
+    format!(
+        "## netmarl replicate --n-sweep — {} seeds × {} steps per N, step rule `{}`, wall time {:.0} s{reused}\n\n",
+        s.seeds, s.steps, s.step_rule, s.wall_s
+    )
 }
 
 /// The networked-vs-centralized separations of `critic`, one line per N.
