@@ -526,8 +526,11 @@ fn kill_minus_9_of_an_agent_and_of_the_plant_resume_from_checkpoints() {
     };
     let mut c = spec.start();
     c.wait_round(150, Duration::from_secs(120));
-    // Agent 2: read its learning steps, kill -9 at once, start it again.
-    let before = c.agent_state(2).unwrap()["steps"].as_u64().unwrap();
+    // Agent 2: read its learning steps and what it reports on disk, kill -9 at once, start
+    // it again.
+    let st = c.agent_state(2).unwrap();
+    let before = st["steps"].as_u64().unwrap();
+    let on_disk = st["checkpoint_on_disk"].as_u64().unwrap_or(0);
     c.agents[2].kill9();
     let killed_at_round = c.plant_round();
     c.agents[2].spawn();
@@ -537,9 +540,16 @@ fn kill_minus_9_of_an_agent_and_of_the_plant_resume_from_checkpoints() {
         st["restored"][1].as_u64().unwrap(),
     );
     let lost = before.saturating_sub(restored);
+    // What it said was on disk survives; and since an agent hands the writer a checkpoint
+    // only once the previous one is on disk, a kill loses under two intervals however slow
+    // the disk (one interval while the newest write is still under way).
     assert!(
-        restored + every >= before,
-        "restored {restored} steps, had at least {before}: more than one checkpoint interval lost"
+        ck_round >= on_disk,
+        "agent 2 restored the checkpoint of round {ck_round}, but reported round {on_disk} on disk before the kill"
+    );
+    assert!(
+        restored + 2 * every >= before,
+        "restored {restored} steps, had at least {before}: more than two checkpoint intervals lost"
     );
     let rejoined = wait_for("agent 2 learning again", Duration::from_secs(60), || {
         c.agent_state(2)
@@ -556,15 +566,19 @@ fn kill_minus_9_of_an_agent_and_of_the_plant_resume_from_checkpoints() {
     // How long the plant waited is wall-clock time, which a loaded machine stretches: it is
     // printed, not asserted (the deadline logic itself is tested on simulated time in
     // env-sim's core tests and tests/cores.rs).
+    // The plant never waits for its writer (a clock must keep its ticks), so how far the
+    // disk trails the cadence depends on the disk; what it reported on disk must survive.
     let first = c.plant_state().unwrap();
-    let plant_round = c.plant_round();
+    let plant_round = first["round"].as_u64().unwrap();
+    let plant_on_disk = first["checkpoint_on_disk"].as_u64().unwrap_or(0);
     c.plant.kill9();
     c.plant.spawn();
     let pst = wait_for("plant back", Duration::from_secs(60), || c.plant_state());
     let restored_round = pst["restored_round"].as_u64().unwrap();
     assert!(
-        restored_round + every >= plant_round && restored_round <= plant_round + 1,
-        "plant restored round {restored_round}, was at {plant_round}"
+        // (a round or two may close between the read and the kill, never a whole interval)
+        restored_round >= plant_on_disk && restored_round < plant_round + every,
+        "plant restored round {restored_round}, was at {plant_round} with round {plant_on_disk} reported on disk"
     );
     c.wait_round(restored_round + 100, Duration::from_secs(120));
     let steps_after: Vec<u64> = (0..4)
@@ -582,7 +596,8 @@ fn kill_minus_9_of_an_agent_and_of_the_plant_resume_from_checkpoints() {
         assert!(a.alive(), "agent {i} exited");
     }
     eprintln!(
-        "plant: killed at round {plant_round}, restored round {restored_round}; max action wait {} ms before (agent kill included), {} ms after, rounds over the deadline {} and {}; agents' steps {steps_before:?} -> {steps_after:?}",
+        "plant: killed at round {plant_round} (on disk {plant_on_disk}, {} checkpoints superseded), restored round {restored_round}; max action wait {} ms before (agent kill included), {} ms after, rounds over the deadline {} and {}; agents' steps {steps_before:?} -> {steps_after:?}",
+        first["checkpoints_superseded"],
         first["max_wait_ms"],
         pst["max_wait_ms"],
         first["rounds_over_deadline"],

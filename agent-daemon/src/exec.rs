@@ -163,7 +163,10 @@ impl Executor<Command> for AgentExec {
                     .zenoh("declare readiness")?;
                 self.ready = Some(token);
             }
-            Command::View(view) => self.status.set(*view),
+            Command::View(mut view) => {
+                view.checkpoint_on_disk = self.writer.progress().0.or(view.restored.map(|r| r.0));
+                self.status.set(*view)
+            }
             Command::Fail(e) => return Err(DaemonError::Agent(e)),
             Command::Log(level, line) => log(self.me, level, &line),
         }

@@ -135,6 +135,14 @@ impl runtime::http::Status for AgentStatus {
             "Intended degree last round",
             v.degree as i64,
         );
+        if let Some(round) = v.checkpoint_on_disk {
+            gauge(
+                reg,
+                "netmarl_agent_checkpoint_on_disk_round",
+                "Round of the newest checkpoint on disk (what a kill -9 resumes from)",
+                round as i64,
+            );
+        }
         let rejected = Family::<Vec<(String, String)>, Counter<u64>>::default();
         for (reason, count) in rejected_by_reason {
             rejected

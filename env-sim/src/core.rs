@@ -146,6 +146,15 @@ pub struct PlantView {
     /// Ticks that came more than a period late (grid points skipped).
     #[serde(default)]
     pub overruns: u64,
+    /// Round of the newest checkpoint on disk (written and synced). The plant hands its
+    /// checkpoints to a writer thread and never waits for it, so under a slow disk this
+    /// trails the cadence; a kill -9 resumes from here. Filled in by the executor, which
+    /// owns the writer.
+    #[serde(default)]
+    pub checkpoint_on_disk: Option<u64>,
+    /// Checkpoints replaced by a newer one before the writer got to them (a slow disk).
+    #[serde(default)]
+    pub checkpoints_superseded: u64,
 }
 
 /// Actions the core refused because of their round (the decoder's own rejections are

@@ -52,7 +52,12 @@ impl Executor<Command> for Exec {
                     }
                 }
             }
-            Command::View(snapshot) => self.status.replace(*snapshot),
+            Command::View(mut snapshot) => {
+                let (on_disk, superseded) = self.writer.progress();
+                snapshot.view.checkpoint_on_disk = on_disk.or(snapshot.view.restored_round);
+                snapshot.view.checkpoints_superseded = superseded;
+                self.status.replace(*snapshot)
+            }
             Command::ActionWait(waited) => self.status.wait_seconds.observe(waited.as_secs_f64()),
             Command::Log(line) => log(line),
             Command::Finished => return Ok(Flow::Stop),

@@ -75,6 +75,20 @@ impl runtime::http::Status for PlantStatus {
             "Round being collected",
             v.round as i64,
         );
+        if let Some(round) = v.checkpoint_on_disk {
+            gauge(
+                reg,
+                "netmarl_plant_checkpoint_on_disk_round",
+                "Round of the newest checkpoint on disk (what a kill -9 resumes from)",
+                round as i64,
+            );
+        }
+        counter(
+            reg,
+            "netmarl_plant_checkpoints_superseded",
+            "Checkpoints replaced by a newer one before the writer reached them (a slow disk)",
+            v.checkpoints_superseded,
+        );
         reg.register(
             "netmarl_plant_action_wait_seconds",
             "Time spent collecting a round's actions",
@@ -157,6 +171,8 @@ mod tests {
                 tick_p50_ms: 20.0,
                 tick_p99_ms: 21.5,
                 overruns: 1,
+                checkpoint_on_disk: Some(5),
+                checkpoints_superseded: 2,
                 actions: [(
                     1,
                     protocol::EdgeCounters {
@@ -189,6 +205,8 @@ mod tests {
             r#"netmarl_plant_tick_interval_seconds{quantile="0.5"} 0.02"#,
             r#"netmarl_plant_tick_interval_seconds{quantile="0.99"} 0.0215"#,
             "netmarl_plant_overruns_total 1",
+            "netmarl_plant_checkpoint_on_disk_round 5",
+            "netmarl_plant_checkpoints_superseded_total 2",
             r#"netmarl_plant_agent_actions_total{agent="1",outcome="late"} 1"#,
             r#"netmarl_plant_agent_actions_total{agent="1",outcome="delivered"} 6"#,
             r#"netmarl_plant_agent_wait_seconds{agent="1"} 0.004"#,

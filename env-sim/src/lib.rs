@@ -112,9 +112,12 @@ pub async fn run(
     runtime::http::stop(http).await;
     // A shared session belongs to the embedded run, which closes it.
     let closed = session.close().await;
-    served?;
+    let (on_disk, superseded) = served?;
     closed?;
-    Ok(core.view().clone())
+    let mut view = core.view().clone();
+    view.checkpoint_on_disk = on_disk.or(view.restored_round);
+    view.checkpoints_superseded = superseded;
+    Ok(view)
 }
 
 fn restore(path: &Path) -> Result<Option<PlantCheckpoint>, RuntimeError> {
@@ -146,7 +149,7 @@ async fn serve(
     status: Arc<PlantStatus>,
     ckpt_path: PathBuf,
     shutdown: impl Future<Output = ()>,
-) -> Result<(), RuntimeError> {
+) -> Result<(Option<u64>, u64), RuntimeError> {
     let writer = checkpoint::Writer::spawn(ckpt_path, CHECKPOINT_FORMAT)?;
     let (events, mut rx) = runtime::events::channel(queue_capacity(spec.config.n));
     let pending = Arc::new(Pending::default());
@@ -180,7 +183,9 @@ async fn serve(
     exec.pending.clear();
     let publishers = exec.pubs.undeclare().await;
     let rest = declared.undeclare().await;
-    ran.and(publishers).and(rest)
+    // What is on disk now that every checkpoint is: for the final view.
+    let progress = exec.writer.progress();
+    ran.and(publishers).and(rest).map(|()| progress)
 }
 
 /// Starts the core, runs [`runtime::drive`], then checkpoints where the run stands

@@ -52,8 +52,13 @@ pub struct AgentView {
     pub edges: BTreeMap<usize, EdgeCounters>,
     /// Counters.
     pub counters: Counters,
-    /// Round of the last checkpoint written.
+    /// Round of the last checkpoint taken (handed to the writer; see `checkpoint_on_disk`).
     pub checkpoint_round: Option<u64>,
+    /// Round of the newest checkpoint on disk (written and synced): what a kill -9 resumes
+    /// from. It trails `checkpoint_round` while a write is under way, by at most one
+    /// checkpoint (an agent waits for the previous write before handing over the next).
+    #[serde(default)]
+    pub checkpoint_on_disk: Option<u64>,
     /// Round and learning steps restored from a checkpoint at start.
     #[schema(value_type = Option<Vec<u64>>)]
     pub restored: Option<(u64, u64)>,
