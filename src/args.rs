@@ -21,7 +21,9 @@ pub struct NetArgs {
     /// Endpoint to listen on (repeatable), e.g. tcp/127.0.0.1:7447.
     #[arg(short = 'l', long = "listen")]
     listen: Vec<String>,
-    /// Endpoint to dial (repeatable). Of two agents only the lower id dials.
+    /// Endpoint to dial (repeatable). An agent dials the plant and every agent with a
+    /// higher id: peers do not relay, so two agents without a session never hear each
+    /// other (each then reports the other unreachable). Or use --scouting.
     #[arg(short = 'e', long = "connect")]
     connect: Vec<String>,
     /// Discover peers by multicast + gossip scouting (containers); off by default.

@@ -53,6 +53,11 @@ struct ClusterSpec {
     /// comparisons need every message of a round kept, and on a loaded 2-core CI host a
     /// message can come later than an adaptive wait's 50 ms floor with no fault at all.
     deadlines: &'static str,
+    /// Agents dial the plant only (no agent-to-agent session: peers do not relay, so they
+    /// never hear each other: the silent run of a mis-wired mesh).
+    plant_only: bool,
+    /// How long the plant and the agents wait for every agent before round 0.
+    start_timeout_ms: u64,
 }
 
 impl Default for ClusterSpec {
@@ -72,6 +77,8 @@ impl Default for ClusterSpec {
             keys: None,
             lossy_lane: false,
             deadlines: "fixed",
+            plant_only: false,
+            start_timeout_ms: 60_000,
         }
     }
 }
@@ -152,7 +159,7 @@ impl ClusterSpec {
             s("--checkpoint-every"),
             self.checkpoint_every.to_string(),
             s("--start-timeout-ms"),
-            s("60000"),
+            self.start_timeout_ms.to_string(),
         ]);
         plant_args.extend([
             s("--listen"),
@@ -206,7 +213,7 @@ impl ClusterSpec {
                 s("--connect"),
                 format!("{}{bind}", ep([127, 0, 0, 1], plant_port)),
             ]);
-            for j in i + 1..n {
+            for j in (i + 1..n).filter(|_| !self.plant_only) {
                 a.extend([
                     s("--connect"),
                     format!("{}{bind}", ep(ip(j), agent_port(j))),
@@ -1155,6 +1162,8 @@ fn probe(
                             agent: 0,
                             a: 50.0,
                             eta: 50.0,
+                            degree: 3,
+                            heard: 3,
                         });
                         let reward = protocol::encode_round(&protocol::RewardMsg {
                             v: protocol::PROTOCOL_VERSION,
@@ -1341,5 +1350,77 @@ fn the_acl_keeps_rewards_private_drops_impersonation_and_refuses_outsiders() {
             "secure: {rounds} rounds equal the simulator; agent 1 got {} of its own rewards and 0 of agent 0's; {} forged messages dropped",
             seen.samples[1], seen.forged
         );
+    }
+}
+
+/// Agents wired to the plant only: each sees no other agent, so nobody is waited for and
+/// the run goes fast with consensus silently off. Each agent must name the others
+/// unreachable (one warning), and the plant must say no gossip edge is heard. How soon
+/// (within one lease of the first silent round, well inside two) is asserted on simulated
+/// time in agent-daemon's core tests; here the wall time is printed.
+#[test]
+fn agents_that_reach_only_the_plant_report_their_neighbours_unreachable() {
+    let spec = ClusterSpec {
+        n: 4,
+        topology: TopologySpec::Full,
+        plant_only: true,
+        start_timeout_ms: 2000,
+        ..ClusterSpec::default()
+    };
+    let mut c = spec.start();
+    c.wait_round(1, Duration::from_secs(60));
+    let started = Instant::now();
+    for i in 0..4 {
+        let others: Vec<u64> = (0..4).filter(|&j| j != i).map(|j| j as u64).collect();
+        let st = wait_for(
+            "agent reports its neighbours unreachable",
+            Duration::from_secs(60),
+            || {
+                c.agent_state(i).filter(|s| {
+                    s["unreachable"].as_array().is_some_and(|u| {
+                        u.iter()
+                            .filter_map(Value::as_u64)
+                            .eq(others.iter().copied())
+                    })
+                })
+            },
+        );
+        assert_eq!(
+            st["peers_alive"],
+            serde_json::json!([i]),
+            "agent {i} sees nobody"
+        );
+        assert_eq!(st["counters"]["gossip_received"], 0);
+        let metrics = http_get(c.agent_http[i], "/metrics").unwrap();
+        assert!(
+            metrics.contains(&format!(
+                "netmarl_agent_unreachable_neighbours{{agent=\"{i}\"}} 3"
+            )),
+            "{metrics}"
+        );
+    }
+    eprintln!(
+        "every agent reported its 3 neighbours unreachable {:.2} s after round 1 (lease 1 s)",
+        started.elapsed().as_secs_f64()
+    );
+    let pst = wait_for(
+        "the plant's view of the edges",
+        Duration::from_secs(30),
+        || {
+            c.plant_state()
+                .filter(|s| s["edges_intended"].as_u64() == Some(12))
+        },
+    );
+    assert_eq!(pst["edges_heard"], 0, "{pst}");
+    wait_for("the plant's warning", Duration::from_secs(30), || {
+        let log = std::fs::read_to_string(c.dir.join("plant.log")).ok()?;
+        log.contains("none hears a neighbour").then_some(())
+    });
+    for (i, a) in c.agents.iter_mut().enumerate() {
+        assert!(a.terminate().unwrap().success(), "agent {i} stops cleanly");
+        let log = std::fs::read_to_string(c.dir.join(format!("agent{i}.log"))).unwrap();
+        let warned: Vec<&str> = log.lines().filter(|l| l.contains("unreachable:")).collect();
+        assert_eq!(warned.len(), 1, "one warning per agent: {warned:?}");
+        assert!(warned[0].contains("WARN"), "{}", warned[0]);
     }
 }

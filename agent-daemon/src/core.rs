@@ -45,6 +45,13 @@ pub const GOSSIP_AHEAD: u64 = 2;
 /// restarted from an older checkpoint: rejected as `stale` and kept off the edge counters,
 /// so an old message replayed cannot paint a healthy edge as lossy.
 pub const GOSSIP_LATE_BEHIND: u64 = 64;
+/// Rounds in a row an intended neighbour acting at the plant must go unheard (besides
+/// [`AgentCore::unreachable_after`] of time) before it is reported unreachable: a pause or
+/// one slow round is not a broken path.
+pub const UNREACHABLE_MIN_ROUNDS: u32 = 3;
+/// How long an unheard neighbour waits to be reported by default: zenoh's link lease as
+/// the daemons set it (1 s), the time in which a cut link is noticed.
+pub const UNREACHABLE_AFTER: Duration = Duration::from_secs(1);
 
 /// Everything that can happen to an agent.
 #[derive(Clone, Debug, PartialEq)]
@@ -175,6 +182,14 @@ pub struct AgentCore {
     last_ckpt_round: Option<u64>,
     /// Set once a [`Command::Fail`] was emitted: the core ignores everything after.
     failed: bool,
+    /// How long an intended neighbour acting at the plant may go unheard before it is
+    /// reported unreachable.
+    unreachable_after: Duration,
+    /// Per agent: since when (and for how many of its intended rounds in a row) none of
+    /// its gossip arrived while the plant saw it act. `None`: heard, or not acting.
+    silent: Vec<Option<(Duration, u32)>>,
+    /// The agents whose action the newest applied step says was missing at the plant.
+    plant_missing: Vec<usize>,
     /// The view (the runtime adds its own decode rejections and queue drops).
     view: AgentView,
     /// Whether the view changed since it was last emitted (a call that emits any command
@@ -224,11 +239,22 @@ impl AgentCore {
             round_now: 0,
             last_ckpt_round: restored.map(|r| r.round),
             failed: false,
+            unreachable_after: UNREACHABLE_AFTER,
+            silent: vec![None; n],
+            plant_missing: Vec::new(),
             view,
             dirty: true,
         };
         core.refresh_learning_view();
         core
+    }
+
+    /// Reports an intended neighbour unreachable once it acted at the plant but none of
+    /// its gossip arrived for `after` and [`UNREACHABLE_MIN_ROUNDS`] of its rounds in a
+    /// row (the daemon passes its link lease; the default is [`UNREACHABLE_AFTER`]).
+    pub fn with_unreachable_after(mut self, after: Duration) -> Self {
+        self.unreachable_after = after;
+        self
     }
 
     /// The agent.
@@ -370,6 +396,14 @@ impl AgentCore {
                     s_next,
                 };
                 self.steps.insert(round, (obs, missing.contains(&self.me)));
+                // An agent the plant did not hear from is down (or cut off from the plant
+                // too), not unreachable from here: its silence starts again when it acts.
+                for &j in &missing {
+                    if let Some(s) = self.silent.get_mut(j) {
+                        *s = None;
+                    }
+                }
+                self.plant_missing = missing;
                 Ok(())
             }
             Event::Reward(r) => {
@@ -556,6 +590,7 @@ impl AgentCore {
             .mix(&received)
             .expect("a pending update exists after learning");
         let timed_out = self.record_edges(&wait);
+        self.report_unreachable(now, out);
         self.inbox.retain(|(_, r), _| *r > wait.round);
         let v = &mut self.view;
         v.degree = wait.intended.len();
@@ -593,9 +628,14 @@ impl AgentCore {
                 Some(delay) => {
                     edge.delivered += 1;
                     self.records[j].arrived(delay);
+                    self.silent[j] = None;
                 }
                 None => {
                     edge.missing += 1;
+                    if !self.plant_missing.contains(&j) {
+                        let (since, rounds) = self.silent[j].unwrap_or((wait.started, 0));
+                        self.silent[j] = Some((since, rounds + 1));
+                    }
                     // A neighbour known gone is not a lossy link; its record is kept.
                     if self.alive.contains(&j) {
                         timed_out = true;
@@ -608,6 +648,54 @@ impl AgentCore {
             edge.delay_p90_ms = millis(rec.p90());
         }
         timed_out
+    }
+
+    /// Reports the intended neighbours that act at the plant but whose gossip has not
+    /// reached this agent for `unreachable_after` and [`UNREACHABLE_MIN_ROUNDS`] rounds:
+    /// one warning when the set grows (naming them), one line when some are heard again;
+    /// the set is in the view (`unreachable`) and on `/metrics`.
+    fn report_unreachable(&mut self, now: Duration, out: &mut Vec<Command>) {
+        let after = self.unreachable_after;
+        let now_set: Vec<usize> = (0..self.n)
+            .filter(|&j| {
+                self.silent[j].is_some_and(|(since, rounds)| {
+                    rounds >= UNREACHABLE_MIN_ROUNDS && now.saturating_sub(since) >= after
+                })
+            })
+            .collect();
+        if now_set == self.view.unreachable {
+            return;
+        }
+        let was = std::mem::replace(&mut self.view.unreachable, now_set);
+        self.dirty = true;
+        let now_set = &self.view.unreachable;
+        let new: Vec<usize> = now_set
+            .iter()
+            .copied()
+            .filter(|j| !was.contains(j))
+            .collect();
+        let back: Vec<usize> = was
+            .iter()
+            .copied()
+            .filter(|j| !now_set.contains(j))
+            .collect();
+        if !new.is_empty() {
+            out.push(Command::Log(
+                Level::WARN,
+                format!(
+                    "intended neighbours {new:?} unreachable: the plant hears them act, but none of their gossip has reached this agent for {:.1} s; consensus runs without them ({} of {} unreachable now). Each pair of agents needs a zenoh path: a direct session (peers do not relay), scouting, or a router between them",
+                    after.as_secs_f64(),
+                    now_set.len(),
+                    self.n - 1
+                ),
+            ));
+        }
+        if !back.is_empty() {
+            out.push(Command::Log(
+                Level::INFO,
+                format!("neighbours {back:?} heard again"),
+            ));
+        }
     }
 
     /// After round `round`'s learning and mixing (its next action already sent): report,
@@ -657,6 +745,8 @@ impl AgentCore {
             agent: self.me,
             a: action.a,
             eta: action.eta,
+            degree: self.view.degree,
+            heard: self.view.neighbours.len(),
         }));
         self.round_now = round;
         self.refresh_learning_view();
@@ -687,6 +777,7 @@ impl AgentCore {
         } else if msg.round + GOSSIP_LATE_BEHIND < open {
             Some(Reject::Stale)
         } else if msg.round < open {
+            self.silent[msg.from] = None;
             self.late(&msg);
             return Ok(());
         } else if msg.round > self.round_now + GOSSIP_AHEAD {
@@ -704,6 +795,7 @@ impl AgentCore {
         if self.inbox.len() >= self.n * (GOSSIP_AHEAD as usize + 2) {
             self.inbox.retain(|(_, r), _| *r >= open);
         }
+        self.silent[msg.from] = None;
         self.inbox
             .entry((msg.from, msg.round))
             .or_insert((msg, now));
@@ -1703,5 +1795,123 @@ mod tests {
         assert!(actions(&out).is_empty());
         assert_eq!(view(&out).counters.rejected.get("stale"), Some(&2));
         assert!(rig.core.steps.is_empty() && rig.core.rewards.is_empty());
+    }
+
+    fn warning_lines(out: &[Command]) -> Vec<&str> {
+        out.iter()
+            .filter_map(|c| match c {
+                Command::Log(Level::WARN, line) => Some(line.as_str()),
+                _ => None,
+            })
+            .collect()
+    }
+
+    /// Agent 0 sees no other agent (no session to them: the silent run of a mesh wired
+    /// to the plant only), while the plant's steps say everybody acts. Rounds of 10 ms,
+    /// agent 2 heard from the gossip of round `heard_from` on (if any); agent `down` is
+    /// missing at the plant. Returns each round's time, commands and view.
+    fn silent_run(
+        rounds: u64,
+        down: Option<usize>,
+        heard_from: Option<u64>,
+    ) -> (Rig, Vec<(Duration, Vec<Command>)>) {
+        let mut rig = Rig::new(4, 1000);
+        rig.alive(0, true);
+        rig.prompt(0);
+        let mut log = Vec::new();
+        for r in 0..rounds {
+            rig.later(10);
+            let mut ev = step(4, r);
+            if let (Some(d), Event::Plant(PlantMsg::Step { missing, .. })) = (down, &mut ev) {
+                missing.push(d);
+            }
+            let mut out = rig.feed(ev);
+            if heard_from.is_some_and(|h| r >= h) {
+                rig.alive(2, true);
+                out.extend(rig.reward(r));
+                out.extend(rig.gossip(2, r));
+            } else {
+                out.extend(rig.reward(r));
+            }
+            log.push((rig.now, out));
+        }
+        (rig, log)
+    }
+
+    #[test]
+    fn neighbours_acting_at_the_plant_but_never_heard_are_reported_once_after_a_lease() {
+        let (rig, log) = silent_run(150, None, None);
+        let warned: Vec<(Duration, &str)> = log
+            .iter()
+            .flat_map(|(t, out)| warning_lines(out).into_iter().map(move |w| (*t, w)))
+            .collect();
+        assert_eq!(
+            warned.len(),
+            1,
+            "one warning, not one per round: {warned:?}"
+        );
+        let (at, line) = warned[0];
+        assert!(line.contains("[1, 2, 3] unreachable"), "{line}");
+        // The first round (10 ms) started the silence; reported at the first round close
+        // a lease (1 s) later, so within one round of it and well inside two leases.
+        assert!(
+            at >= Duration::from_millis(1010) && at <= Duration::from_millis(1030),
+            "reported at {at:?}"
+        );
+        assert_eq!(rig.core.view().unreachable, [1, 2, 3]);
+        // Before the lease was up nothing was reported.
+        assert!(
+            log.iter()
+                .filter(|(t, _)| *t < Duration::from_millis(1010))
+                .all(|(_, out)| warning_lines(out).is_empty())
+        );
+    }
+
+    #[test]
+    fn a_neighbour_heard_again_leaves_the_set_and_one_down_at_the_plant_never_enters_it() {
+        // Agent 3 is missing at the plant every round (down): not a path problem.
+        let (rig, log) = silent_run(150, Some(3), Some(120));
+        assert_eq!(rig.core.view().unreachable, [1]);
+        let lines: Vec<&str> = log
+            .iter()
+            .flat_map(|(_, out)| out.iter())
+            .filter_map(|c| match c {
+                Command::Log(_, line) => Some(line.as_str()),
+                _ => None,
+            })
+            .collect();
+        assert!(
+            lines.iter().any(|l| l.contains("[1, 2] unreachable")),
+            "{lines:?}"
+        );
+        assert!(
+            lines
+                .iter()
+                .any(|l| l.contains("neighbours [2] heard again")),
+            "{lines:?}"
+        );
+        assert!(!lines.iter().any(|l| l.contains("3]")), "{lines:?}");
+    }
+
+    #[test]
+    fn slow_rounds_report_a_neighbour_only_after_three_unheard_rounds() {
+        // A plant on a 2 s clock: one unheard round is already longer than the lease, so
+        // time alone would report agent 2 at its second miss; three rounds are needed.
+        let mut rig = Rig::running(3, 1000, 10);
+        for r in 10..13 {
+            rig.later(2000);
+            rig.step(r);
+            rig.reward(r);
+            rig.gossip(1, r);
+            let out = rig.fire();
+            assert_eq!(view(&out).missing, [2]);
+            let expect: &[usize] = if r < 12 { &[] } else { &[2] };
+            assert_eq!(rig.core.view().unreachable, expect, "round {r}");
+            assert_eq!(warning_lines(&out).len(), usize::from(r == 12), "round {r}");
+        }
+        // Heard again: off the list at once.
+        rig.later(2000);
+        rig.round(13);
+        assert!(rig.core.view().unreachable.is_empty());
     }
 }

@@ -147,7 +147,14 @@ async fn serve(
     let ckpt_path = opts.data.file(&format!("agent-{me}.ckpt"));
     let (agent, restored) = load(&model, me, &ckpt_path)?;
     let clock = Clock::new();
-    let mut core = AgentCore::new(agent, &spec, restored, clock.now());
+    // A neighbour unheard for a lease (the time in which zenoh notices a dead link) is
+    // reported; on a shared session (an embedded run) every agent reaches every other.
+    let unreachable_after = match &opts.network {
+        Network::Own(net) => Duration::from_millis(net.lease_ms),
+        Network::Shared(_) => crate::core::UNREACHABLE_AFTER,
+    };
+    let mut core = AgentCore::new(agent, &spec, restored, clock.now())
+        .with_unreachable_after(unreachable_after);
     let (tx, mut rx) = runtime::events::channel(EVENT_QUEUE);
     let status = Arc::new(AgentStatus::new(core.view().clone(), tx.dropped_counter()));
     let http = runtime::http::serve_status(opts.http, status.clone()).await?;

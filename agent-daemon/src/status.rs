@@ -135,6 +135,12 @@ impl runtime::http::Status for AgentStatus {
             "Intended degree last round",
             v.degree as i64,
         );
+        gauge(
+            reg,
+            "netmarl_agent_unreachable_neighbours",
+            "Intended neighbours the plant hears act whose gossip does not reach this agent",
+            v.unreachable.len() as i64,
+        );
         if let Some(round) = v.checkpoint_on_disk {
             gauge(
                 reg,

@@ -263,15 +263,17 @@ function drawTable(rows) {
   for (const a of rows) {
     const tr = document.createElement("tr");
     const rejected = Object.entries(a.rejected).map(([k, v]) => `${k} ${v}`).join(", ") || "0";
-    const cells = [a.id, a.alive ? "yes" : "DOWN", a.round ?? "–",
+    const state = a.alive ? "yes" : (a.unreachable ? "unreachable" : "DOWN");
+    const cells = [a.id, state, a.round ?? "–",
       a.last_seen_s === null ? "never" : fmt(a.last_seen_s, 1) + " s", a.degree ?? "–",
       a.neighbours.length + (a.missing.length ? ` (−${a.missing.length})` : ""),
       fmt(a.mu), fmt(a.td_error), fmtSci(a.disagreement), fmt(a.q_probe),
-      `${a.gossip_sent ?? "–"} / ${a.gossip_received ?? "–"}`, rejected, a.checkpoint_round ?? "–"];
+      `${a.gossip_sent ?? "–"} / ${a.gossip_received ?? "–"}`, rejected, a.checkpoint_round ?? "–",
+      a.unreachable_neighbours.length ? a.unreachable_neighbours.join(", ") : "–"];
     cells.forEach((v, k) => {
       const td = document.createElement("td");
       td.textContent = String(v);
-      if (k === 1 && !a.alive) td.className = "down";
+      if ((k === 1 && !a.alive) || (k === cells.length - 1 && a.unreachable_neighbours.length)) td.className = "down";
       tr.appendChild(td);
     });
     body.appendChild(tr);
@@ -292,6 +294,10 @@ async function refresh() {
     $("st-alive").textContent = `${run.agents_alive}/${run.agents_expected}`;
     $("st-dis").textContent = fmtSci(run.disagreement);
     $("st-paused").hidden = !run.paused;
+    $("st-edges").textContent = run.edges_intended === null ? "–" : `${run.edges_heard}/${run.edges_intended}`;
+    $("st-silent").hidden = !(run.edges_intended > 0 && run.edges_heard === 0);
+    $("st-unreachable").hidden = run.unreachable.length === 0;
+    $("st-unreachable-list").textContent = run.unreachable.join(", ");
     drawClock(run.clock);
     drawGraph(topo, loss);
     drawEdgeTable(loss);

@@ -122,6 +122,16 @@ pub struct RunStatus {
     pub disagreement: Option<f64>,
     /// Seconds since the last plant status.
     pub plant_status_age_s: Option<f64>,
+    /// Roles of the run this dashboard has no zenoh path to: `plant` when neither its
+    /// liveliness nor a fresh status arrives; `agent-<i>` when the plant hears agent i but
+    /// this dashboard does not (peers do not relay: it needs a session to each agent, or
+    /// scouting).
+    pub unreachable: Vec<String>,
+    /// Gossip edges the agents heard and intended in their last closed rounds, as the
+    /// plant's last status summed them (none before a status).
+    pub edges_heard: Option<u64>,
+    /// See `edges_heard`.
+    pub edges_intended: Option<u64>,
     /// Seconds since this dashboard started.
     pub uptime_s: f64,
 }
@@ -188,6 +198,12 @@ pub struct AgentRow {
     pub checkpoint_round: Option<u64>,
     /// Seconds since the last state poll answered.
     pub state_age_s: Option<f64>,
+    /// The plant hears this agent act, but this dashboard has no path to it (neither its
+    /// liveliness nor its telemetry reach here).
+    pub unreachable: bool,
+    /// Intended neighbours this agent cannot hear although the plant hears them (its own
+    /// report, from the last state poll).
+    pub unreachable_neighbours: Vec<usize>,
 }
 
 /// An edge of `GET /api/v1/topology`.
@@ -351,10 +367,35 @@ impl Hub {
             .map(|(v, at)| (v.clone(), at.elapsed()))
     }
 
+    /// Agents a fresh plant status says are alive but whose liveliness is not seen here.
+    fn unreachable_agents(l: &Live) -> BTreeSet<usize> {
+        l.plant
+            .as_ref()
+            .filter(|(_, at)| at.elapsed() < FRESH_STATE)
+            .map(|(p, _)| {
+                p.alive
+                    .iter()
+                    .copied()
+                    .filter(|i| !l.alive.contains(i))
+                    .collect()
+            })
+            .unwrap_or_default()
+    }
+
     /// `GET /run`.
     pub fn run_status(&self) -> RunStatus {
         let l = self.live();
         let plant = l.plant.as_ref();
+        let plant_fresh = plant.is_some_and(|(_, at)| at.elapsed() < FRESH_STATE);
+        let mut unreachable: Vec<String> = Vec::new();
+        if !l.plant_alive && !plant_fresh {
+            unreachable.push("plant".into());
+        }
+        unreachable.extend(
+            Self::unreachable_agents(&l)
+                .into_iter()
+                .map(|i| format!("agent-{i}")),
+        );
         RunStatus {
             run: self.spec.run.clone(),
             spec: serde_json::to_value(&self.spec).expect("spec serialises"),
@@ -382,12 +423,16 @@ impl Hub {
             disagreement: l.network_disagreement.map(|d| d.0),
             plant_status_age_s: plant.map(|(_, at)| at.elapsed().as_secs_f64()),
             uptime_s: self.started.elapsed().as_secs_f64(),
+            unreachable,
+            edges_heard: plant.map(|(p, _)| p.edges_heard),
+            edges_intended: plant.map(|(p, _)| p.edges_intended),
         }
     }
 
     /// `GET /agents`.
     pub fn agents(&self) -> Vec<AgentRow> {
         let l = self.live();
+        let unreachable = Self::unreachable_agents(&l);
         (0..self.n())
             .map(|i| {
                 let t = l.telemetry.get(&i);
@@ -412,6 +457,11 @@ impl Hub {
                         .unwrap_or_default(),
                     checkpoint_round: v.and_then(|(s, _)| s.view.checkpoint_round),
                     state_age_s: v.map(|(_, at)| at.elapsed().as_secs_f64()),
+                    unreachable: unreachable.contains(&i),
+                    unreachable_neighbours: v
+                        .filter(|(_, at)| at.elapsed() < FRESH_STATE)
+                        .map(|(s, _)| s.view.unreachable.clone())
+                        .unwrap_or_default(),
                 }
             })
             .collect()

@@ -69,6 +69,8 @@ fn status(round: u64) -> PlantStatusMsg {
         period_ms: 0,
         tick_p50_ms: 0.0,
         tick_p99_ms: 0.0,
+        edges_heard: 8,
+        edges_intended: 10,
     }
 }
 
@@ -784,4 +786,78 @@ async fn the_openapi_document_states_the_edge_window_and_threshold() {
     }
     let run = &doc["components"]["schemas"]["RunStatus"]["properties"];
     assert!(run["clock"].is_object(), "{run}");
+}
+
+#[tokio::test]
+async fn roles_the_plant_hears_but_the_dashboard_cannot_are_named() {
+    // A dashboard that reaches the plant but only agents 0-2 (no session to 3 and 4):
+    // the plant's status says all five act.
+    let hub = Hub::new(spec()).unwrap();
+    for i in 0..3 {
+        hub.on_agent_alive(i, true);
+        hub.on_telemetry(telemetry(i, 11));
+    }
+    hub.on_plant_alive(true);
+    hub.on_plant_status(PlantStatusMsg {
+        edges_heard: 0,
+        edges_intended: 20,
+        ..status(11)
+    });
+    hub.on_poll(vec![AgentView {
+        unreachable: vec![3, 4],
+        ..view(0, hub.k(), 1)
+    }]);
+    let st = AppState::new(hub, Io::new(N, Arc::new(Offline), None, Some(TOKEN.into())));
+    let (_, body) = call(&st, get("/api/v1/run")).await;
+    let run: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(
+        run["unreachable"],
+        serde_json::json!(["agent-3", "agent-4"]),
+        "{run}"
+    );
+    assert_eq!(
+        (run["edges_heard"].as_u64(), run["edges_intended"].as_u64()),
+        (Some(0), Some(20))
+    );
+    let (_, body) = call(&st, get("/api/v1/agents")).await;
+    let rows: Vec<serde_json::Value> = serde_json::from_str(&body).unwrap();
+    let flags: Vec<(bool, bool)> = rows
+        .iter()
+        .map(|r| {
+            (
+                r["alive"].as_bool().unwrap(),
+                r["unreachable"].as_bool().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        flags,
+        [
+            (true, false),
+            (true, false),
+            (true, false),
+            (false, true),
+            (false, true)
+        ]
+    );
+    assert_eq!(rows[0]["unreachable_neighbours"], serde_json::json!([3, 4]));
+    assert_eq!(rows[1]["unreachable_neighbours"], serde_json::json!([]));
+    // An agent the plant does not hear either is down, not unreachable; a plant neither
+    // alive nor reporting is named.
+    let hub = Hub::new(spec()).unwrap();
+    let st = AppState::new(hub, Io::new(N, Arc::new(Offline), None, Some(TOKEN.into())));
+    let (_, body) = call(&st, get("/api/v1/run")).await;
+    let run: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(run["unreachable"], serde_json::json!(["plant"]), "{run}");
+    let (_, body) = call(&st, get("/api/v1/agents")).await;
+    assert!(!body.contains("\"unreachable\":true"), "{body}");
+    let (_, page) = call(&st, get("/")).await;
+    for id in [
+        "st-unreachable",
+        "st-unreachable-list",
+        "st-silent",
+        "st-edges",
+    ] {
+        assert!(page.contains(&format!("id=\"{id}\"")), "{id}");
+    }
 }

@@ -146,6 +146,13 @@ pub struct PlantView {
     /// Ticks that came more than a period late (grid points skipped).
     #[serde(default)]
     pub overruns: u64,
+    /// Gossip edges heard in the agents' last closed rounds, summed over the actions of
+    /// the last round applied (each agent reports its own; the plant sees no gossip).
+    #[serde(default)]
+    pub edges_heard: u64,
+    /// Gossip edges intended in the same rounds (the sum of the agents' degrees).
+    #[serde(default)]
+    pub edges_intended: u64,
     /// Round of the newest checkpoint on disk (written and synced). The plant hands its
     /// checkpoints to a writer thread and never waits for it, so under a slow disk this
     /// trails the cadence; a kill -9 resumes from here. Filled in by the executor, which
@@ -260,6 +267,19 @@ pub enum LogLine {
         alive: usize,
         /// Agents in the run.
         n: usize,
+        /// Gossip edges heard and intended over the window, as the agents' actions
+        /// reported them.
+        edges_heard: u64,
+        /// See `edges_heard`.
+        edges_intended: u64,
+    },
+    /// Agents act, but over a whole progress window not one of them heard any intended
+    /// neighbour's gossip: consensus is not running (logged once until an edge is heard).
+    NoConsensus {
+        /// Next round.
+        round: u64,
+        /// Intended edges over the window.
+        edges_intended: u64,
     },
     /// An action outside the window (`count`: so far for this reason; logged on powers of
     /// two).
@@ -353,6 +373,13 @@ struct Windows {
     run_started: Duration,
     /// When the progress line was last logged.
     last_log: Duration,
+    /// Gossip edges the agents that acted since the last progress line heard on, and
+    /// intended (summed over their actions).
+    edges_heard: u64,
+    edges_intended: u64,
+    /// A progress window with intended edges and not one heard was reported, and no edge
+    /// was heard since.
+    warned_no_consensus: bool,
 }
 
 fn push_bounded<T>(q: &mut VecDeque<T>, x: T) {
@@ -725,11 +752,17 @@ impl PlantCore {
         let mut means = vec![0.0; self.n];
         let mut missing = Vec::new();
         let cap = Duration::from_millis(self.timing.action_deadline_ms);
+        self.view.edges_heard = 0;
+        self.view.edges_intended = 0;
         for i in 0..self.n {
             let edge = self.view.actions.entry(i).or_default();
             let rec = &mut self.records[i];
             match self.actions[i].take() {
                 Some((m, at)) => {
+                    self.view.edges_heard += m.heard as u64;
+                    self.view.edges_intended += m.degree as u64;
+                    self.windows.edges_heard += m.heard as u64;
+                    self.windows.edges_intended += m.degree as u64;
                     self.held[i] = (m.a, m.eta);
                     self.missed_in_a_row[i] = 0;
                     edge.delivered += 1;
@@ -869,6 +902,11 @@ impl PlantCore {
             return;
         }
         self.windows.last_log = now;
+        let w = &mut self.windows;
+        let (heard, intended) = (
+            std::mem::take(&mut w.edges_heard),
+            std::mem::take(&mut w.edges_intended),
+        );
         out.push(Command::Log(LogLine::Progress {
             round: self.round,
             rounds_per_second: self.view.rounds_per_second,
@@ -876,7 +914,18 @@ impl PlantCore {
             missing_actions: self.view.missing_actions,
             alive: self.alive.len(),
             n: self.n,
+            edges_heard: heard,
+            edges_intended: intended,
         }));
+        if heard > 0 {
+            w.warned_no_consensus = false;
+        } else if intended > 0 && !w.warned_no_consensus {
+            w.warned_no_consensus = true;
+            out.push(Command::Log(LogLine::NoConsensus {
+                round: self.round,
+                edges_intended: intended,
+            }));
+        }
     }
 
     fn finish(&mut self, out: &mut Vec<Command>) {
@@ -914,6 +963,8 @@ impl PlantCore {
             period_ms: v.period_ms,
             tick_p50_ms: v.tick_p50_ms,
             tick_p99_ms: v.tick_p99_ms,
+            edges_heard: v.edges_heard,
+            edges_intended: v.edges_intended,
         }
     }
 }

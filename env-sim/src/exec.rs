@@ -87,8 +87,17 @@ fn log(line: LogLine) {
             missing_actions,
             alive,
             n,
+            edges_heard,
+            edges_intended,
         } => info!(
-            "round {round}: {rounds_per_second:.0} rounds/s, averaged reward {reward_window:.4} (last 100 rounds), missing actions {missing_actions}, agents alive {alive}/{n}"
+            "round {round}: {rounds_per_second:.0} rounds/s, averaged reward {reward_window:.4} (last 100 rounds), missing actions {missing_actions}, agents alive {alive}/{n}, gossip edges heard {edges_heard} of {edges_intended} intended (last second)"
+        ),
+        LogLine::NoConsensus {
+            round,
+            edges_intended,
+        } => warn!(
+            round,
+            "agents act but none hears a neighbour: 0 of {edges_intended} intended gossip edges delivered in the last second, so consensus is not running. Each pair of agents needs a zenoh path (a direct session: peers do not relay; scouting; or a router); see each agent's `unreachable`"
         ),
         // Expected right after a restart (agents and plant resyncing): not a warning.
         LogLine::OutOfWindow { reason, count } => debug!(

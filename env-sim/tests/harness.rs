@@ -109,6 +109,8 @@ fn through_the_core(skip: impl Fn(u64, usize) -> bool) -> Vec<Round> {
                 agent,
                 a,
                 eta,
+                degree: N - 1,
+                heard: N - 1,
             };
             feed(&mut core, now, Input::Event(Event::Action(msg)), &mut out);
         }

@@ -42,6 +42,11 @@ pub struct AgentView {
     pub weights: Vec<(usize, f64)>,
     /// Intended neighbours whose gossip missed the deadline last round.
     pub missing: Vec<usize>,
+    /// Intended neighbours the plant hears act whose gossip has not reached this agent
+    /// for a lease and several rounds in a row: no working path between the two (a wiring
+    /// or network fault, not a dead agent).
+    #[serde(default)]
+    pub unreachable: Vec<usize>,
     /// Agents whose liveliness token this agent sees (direct sessions).
     pub peers_alive: Vec<usize>,
     /// Gossip messages mixed, per sender.

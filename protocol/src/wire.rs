@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 /// Version of this contract; a message of another version is rejected.
-pub const PROTOCOL_VERSION: u32 = 3;
+pub const PROTOCOL_VERSION: u32 = 4;
 
 /// Timing of a run (all in milliseconds).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -265,6 +265,11 @@ pub struct ActionMsg {
     pub a: f64,
     /// Policy mean it was drawn around.
     pub eta: f64,
+    /// The agent's intended degree in its last closed gossip round (0 before the first).
+    /// With `heard`, lets the plant, which sees no gossip, count the run's live edges.
+    pub degree: usize,
+    /// How many of those intended neighbours' critics it heard and mixed (≤ `degree`).
+    pub heard: usize,
 }
 
 /// Agent `from`'s critic after its local TD step, for round `round`.
@@ -346,6 +351,13 @@ pub struct PlantStatusMsg {
     /// 99th percentile tick-to-tick interval over the last ticks, ms (clock mode).
     #[serde(default)]
     pub tick_p99_ms: f64,
+    /// Gossip edges the agents that acted in the last round heard in their last closed
+    /// round (each reports its own with its action).
+    #[serde(default)]
+    pub edges_heard: u64,
+    /// Gossip edges they intended in it (the sum of their degrees).
+    #[serde(default)]
+    pub edges_intended: u64,
 }
 
 /// A command for the plant's `control` queryable.
@@ -598,6 +610,9 @@ pub fn decode_action(
         return Err(Reject::Sender);
     }
     finite([msg.a, msg.eta])?;
+    if msg.degree >= n || msg.heard > msg.degree {
+        return Err(Reject::Dimension);
+    }
     window.check(msg.round)?;
     Ok(msg)
 }
@@ -836,6 +851,8 @@ mod tests {
             agent: 1,
             a: 0.3,
             eta: 0.2,
+            degree: 1,
+            heard: 1,
         });
         assert!(
             decode_action(

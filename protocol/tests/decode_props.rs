@@ -54,6 +54,7 @@ proptest! {
         }
         if let Ok(m) = decode_action(&bytes, from, n, w) {
             prop_assert!(m.agent == from && from < n && m.a.is_finite() && m.eta.is_finite());
+            prop_assert!(m.degree < n && m.heard <= m.degree);
         }
         if let Ok(PlantMsg::Step { actions, means, s, s_next, missing, .. }) = decode_plant(&bytes, n) {
             prop_assert!(actions.len() == n && means.len() == n);
@@ -127,7 +128,7 @@ proptest! {
         round in 0u64..20, n in 1usize..6, len_a in 0usize..7, len_m in 0usize..7,
         xs in proptest::collection::vec(any_f64(), 14),
         missing in proptest::collection::vec(0usize..8, 0..3),
-        agent in 0usize..7, key in 0usize..7,
+        agent in 0usize..7, key in 0usize..7, degree in 0usize..7, heard in 0usize..7,
     ) {
         let step = PlantMsg::Step {
             v: PROTOCOL_VERSION, round, s: xs[0], actions: xs[1..1 + len_a].to_vec(),
@@ -136,9 +137,10 @@ proptest! {
         let ok = len_a == n && len_m == n && missing.iter().all(|&j| j < n)
             && xs[..1 + len_a].iter().chain(&xs[7..7 + len_m]).chain([&xs[13]]).all(|x| x.is_finite());
         prop_assert_eq!(decode_plant(&encode_round(&step), n).is_ok(), ok);
-        let act = ActionMsg { v: PROTOCOL_VERSION, round, agent, a: xs[1], eta: xs[2] };
+        let act = ActionMsg { v: PROTOCOL_VERSION, round, agent, a: xs[1], eta: xs[2], degree, heard };
         let w = Window { now: round, behind: 0, ahead: 0 };
-        let ok = agent == key && key < n && xs[1].is_finite() && xs[2].is_finite();
+        let ok = agent == key && key < n && xs[1].is_finite() && xs[2].is_finite()
+            && degree < n && heard <= degree;
         prop_assert_eq!(decode_action(&encode_round(&act), key, n, w).is_ok(), ok);
         let rew = RewardMsg { v: PROTOCOL_VERSION, round, agent, reward: xs[3] };
         let me = agent % 3;

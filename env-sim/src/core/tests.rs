@@ -41,6 +41,8 @@ fn action(round: u64, agent: usize) -> ActionMsg {
         agent,
         a,
         eta: a / 2.0,
+        degree: N - 1,
+        heard: (N - 1).min(agent),
     }
 }
 
@@ -827,4 +829,78 @@ fn the_view_and_the_status_agree_and_reach_the_snapshot() {
     // Agents outside the run are ignored.
     assert!(sim.ev(Event::Alive { agent: N, up: true }).is_empty());
     assert_eq!(sim.core.view().alive, [0, 1, 2]);
+}
+
+#[test]
+fn the_progress_line_counts_heard_edges_and_a_run_without_any_warns_once() {
+    let mut sim = Sim::started(&spec(N));
+    // Every agent reports degree N - 1 and heard min(N - 1, id): 0 + 1 + 2 = 3 of 6.
+    let mut lines = Vec::new();
+    // Rounds every 50 ms (under the 100 ms action deadline: nobody is missing).
+    for _ in 0..50 {
+        sim.now += ms(50);
+        lines.extend(logs(&sim.full_round()));
+    }
+    let v = sim.core.view();
+    assert_eq!((v.edges_heard, v.edges_intended), (3, 6));
+    let progress: Vec<(u64, u64)> = lines
+        .iter()
+        .filter_map(|l| match l {
+            LogLine::Progress {
+                edges_heard,
+                edges_intended,
+                ..
+            } => Some((*edges_heard, *edges_intended)),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(progress.len(), 2, "{lines:?}");
+    assert!(
+        progress.iter().all(|&(h, d)| d >= 6 && 2 * h == d),
+        "{progress:?}"
+    );
+    // From now on nobody hears anybody: the silent run of a mesh that reaches only the
+    // plant. One warning once a whole window went unheard, however long it lasts.
+    let silent = |sim: &mut Sim| {
+        let round = sim.round();
+        let out: Vec<Command> = (0..N)
+            .flat_map(|i| {
+                let msg = ActionMsg {
+                    heard: 0,
+                    ..action(round, i)
+                };
+                sim.ev(Event::Action(msg))
+            })
+            .collect();
+        logs(&out)
+    };
+    let mut warned = Vec::new();
+    for _ in 0..80 {
+        sim.now += ms(50);
+        let rounds_logs = silent(&mut sim);
+        warned.extend(
+            rounds_logs
+                .into_iter()
+                .filter(|l| matches!(l, LogLine::NoConsensus { .. }))
+                .map(|_| sim.now),
+        );
+    }
+    assert_eq!(warned.len(), 1, "{warned:?}");
+    // The window of the first progress line after the switch still held heard edges.
+    assert!(warned[0] >= ms(3500) && warned[0] <= ms(4100), "{warned:?}");
+    assert_eq!(sim.core.view().edges_heard, 0);
+    // Heard again, then silent again: warned again.
+    for _ in 0..24 {
+        sim.now += ms(50);
+        sim.full_round();
+    }
+    let mut again = 0;
+    for _ in 0..50 {
+        sim.now += ms(50);
+        again += silent(&mut sim)
+            .iter()
+            .filter(|l| matches!(l, LogLine::NoConsensus { .. }))
+            .count();
+    }
+    assert_eq!(again, 1);
 }
