@@ -23,10 +23,16 @@ pub struct NetArgs {
     listen: Vec<String>,
     /// Endpoint to dial (repeatable). An agent dials the plant and every agent with a
     /// higher id: peers do not relay, so two agents without a session never hear each
-    /// other (each then reports the other unreachable). Or use --scouting.
+    /// other (each then reports the other unreachable). Or dial only the plant with
+    /// --discovery gossip.
     #[arg(short = 'e', long = "connect")]
     connect: Vec<String>,
-    /// Discover peers by multicast + gossip scouting (containers); off by default.
+    /// How to find peers beyond the endpoints dialed: `off` (explicit wiring), `gossip`
+    /// (learn the other agents from the peers dialed: give an agent only the plant's
+    /// locator), `multicast` (gossip and LAN multicast, e.g. one docker bridge).
+    #[arg(long, value_enum, default_value_t = DiscoveryArg::Off, env = "NETMARL_DISCOVERY")]
+    discovery: DiscoveryArg,
+    /// Same as `--discovery multicast`.
     #[arg(long, env = "NETMARL_SCOUTING")]
     scouting: bool,
     /// Zenoh JSON5 config file applied before netmarl's settings.
@@ -40,6 +46,17 @@ pub struct NetArgs {
     /// on the reliable link.
     #[arg(long, value_enum, default_value_t = Lane::Off, env = "NETMARL_LOSSY_LANE")]
     lossy_lane: Lane,
+}
+
+/// `--discovery` (`protocol::net::Discovery`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum DiscoveryArg {
+    /// Explicit endpoints only.
+    Off,
+    /// Peers learned through the sessions a process has.
+    Gossip,
+    /// Gossip and LAN multicast.
+    Multicast,
 }
 
 /// `--lossy-lane`: whether per-round messages get a best-effort link of their own
@@ -79,7 +96,11 @@ impl NetArgs {
         NetOptions {
             listen: self.listen.clone(),
             connect: self.connect.clone(),
-            scouting: self.scouting,
+            discovery: match (self.scouting, self.discovery) {
+                (true, _) | (_, DiscoveryArg::Multicast) => protocol::net::Discovery::Multicast,
+                (false, DiscoveryArg::Gossip) => protocol::net::Discovery::Gossip,
+                (false, DiscoveryArg::Off) => protocol::net::Discovery::Off,
+            },
             config_file: self.zenoh_config.clone(),
             lease_ms: self.lease_ms,
             lossy_lane: self.lossy_lane.on(),

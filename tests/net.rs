@@ -58,6 +58,8 @@ struct ClusterSpec {
     plant_only: bool,
     /// How long the plant and the agents wait for every agent before round 0.
     start_timeout_ms: u64,
+    /// `--discovery` of every process (`off`: the explicit wiring above).
+    discovery: &'static str,
 }
 
 impl Default for ClusterSpec {
@@ -79,6 +81,7 @@ impl Default for ClusterSpec {
             deadlines: "fixed",
             plant_only: false,
             start_timeout_ms: 60_000,
+            discovery: "off",
         }
     }
 }
@@ -178,6 +181,8 @@ impl ClusterSpec {
             s(if self.lossy_lane { "on" } else { "off" }),
         ];
         plant_args.extend(lane.clone());
+        let discovery = [s("--discovery"), s(self.discovery)];
+        plant_args.extend(discovery.clone());
         let mut agents = Vec::new();
         for i in 0..n {
             // Dial with our own address as source, so OS rules can tell agents apart.
@@ -221,6 +226,7 @@ impl ClusterSpec {
             }
             a.extend(config(protocol::secure::Role::Agent(i)));
             a.extend(lane.clone());
+            a.extend(discovery.clone());
             agents.push(Proc::start(a, dir.join(format!("agent{i}.log"))));
         }
         let plant = Proc::start(plant_args, dir.join("plant.log"));
@@ -340,15 +346,20 @@ fn a_fault_free_networked_run_is_bit_identical_to_the_simulator() {
 
 /// Metropolis weights depend on both ends' degrees, so every agent must agree on the
 /// round's random graph and on every neighbour's degree: across processes the run still
-/// equals the simulator bit for bit (the uniform rule above checks less).
+/// equals the simulator bit for bit (the uniform rule above checks less). The agents are
+/// given only the plant's locator and find each other by gossip discovery: the run
+/// equals the simulator only if every intended edge delivered every round, so the
+/// discovered mesh is the intended graph.
 #[test]
-fn a_metropolis_weighted_networked_run_is_bit_identical_to_the_simulator() {
+fn a_metropolis_weighted_run_of_agents_that_dial_only_the_plant_equals_the_simulator() {
     let rounds = 1000;
     let spec = ClusterSpec {
         n: 6,
         weights: WeightRule::Metropolis,
         rounds: Some(rounds),
         lease_ms: 5000,
+        plant_only: true,
+        discovery: "gossip",
         ..ClusterSpec::default()
     };
     let mut c = spec.start();
@@ -368,8 +379,17 @@ fn a_metropolis_weighted_networked_run_is_bit_identical_to_the_simulator() {
             .any(|p| (p[1].as_f64().unwrap() - uniform).abs() > 1e-12)
     });
     assert!(uneven, "every agent's last weights were uniform");
+    for i in 0..spec.n {
+        let st = c.agent_state(i).unwrap();
+        assert_eq!(
+            st["peers_alive"].as_array().unwrap().len(),
+            spec.n,
+            "agent {i}: {st}"
+        );
+        assert_eq!(st["unreachable"], serde_json::json!([]), "agent {i}");
+    }
     eprintln!(
-        "metropolis: 6 agents x {rounds} rounds in separate processes equal the simulator bit for bit"
+        "metropolis, discovered mesh: 6 agents dialing only the plant x {rounds} rounds in separate processes equal the simulator bit for bit"
     );
 }
 
@@ -1422,5 +1442,62 @@ fn agents_that_reach_only_the_plant_report_their_neighbours_unreachable() {
         let warned: Vec<&str> = log.lines().filter(|l| l.contains("unreachable:")).collect();
         assert_eq!(warned.len(), 1, "one warning per agent: {warned:?}");
         assert!(warned[0].contains("WARN"), "{}", warned[0]);
+    }
+}
+
+/// Agents that dial only the plant (gossip discovery): agent 2 stopped and started again
+/// listening on another port is found again by the others with no change to their
+/// configuration, and the edges to it carry gossip both ways.
+#[test]
+fn an_agent_restarted_on_another_port_is_rediscovered() {
+    let spec = ClusterSpec {
+        n: 4,
+        topology: TopologySpec::Full,
+        plant_only: true,
+        discovery: "gossip",
+        gossip_deadline_ms: 300,
+        action_deadline_ms: 800,
+        ..ClusterSpec::default()
+    };
+    let mut c = spec.start();
+    c.wait_round(100, Duration::from_secs(120));
+    assert!(c.agents[2].terminate().unwrap().success());
+    let old = {
+        let args = &mut c.agents[2].args;
+        let at = args.iter().position(|a| a == "--listen").unwrap() + 1;
+        let port = free_ports(&[[127, 0, 0, 1]], 1);
+        std::mem::replace(&mut args[at], format!("tcp/127.0.0.1:{port}"))
+    };
+    let new = c.agents[2].args.clone();
+    c.agents[2].spawn();
+    let mixed = |c: &Cluster, i: usize| {
+        c.agent_state(i)
+            .and_then(|s| s["mixed_from"]["2"].as_u64())
+            .unwrap_or(0)
+    };
+    let before: Vec<u64> = [0, 1, 3].iter().map(|&i| mixed(&c, i)).collect();
+    wait_for(
+        "agent 2 mixing all three again",
+        Duration::from_secs(60),
+        || {
+            let st = c.agent_state(2)?;
+            (st["neighbours"] == serde_json::json!([0, 1, 3])).then_some(())
+        },
+    );
+    wait_for(
+        "the others mixing agent 2 again",
+        Duration::from_secs(60),
+        || {
+            let now: Vec<u64> = [0, 1, 3].iter().map(|&i| mixed(&c, i)).collect();
+            now.iter().zip(&before).all(|(a, b)| a > b).then_some(())
+        },
+    );
+    let listen = new.iter().position(|a| a == "--listen").unwrap() + 1;
+    eprintln!(
+        "agent 2 moved from {old} to {} and was found again by 0, 1 and 3",
+        new[listen]
+    );
+    for (i, a) in c.agents.iter_mut().enumerate() {
+        assert!(a.terminate().unwrap().success(), "agent {i} stops cleanly");
     }
 }

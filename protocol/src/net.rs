@@ -33,8 +33,8 @@ pub struct NetOptions {
     pub listen: Vec<String>,
     /// Endpoints to dial. One dialer per edge: of two agents only the lower id dials.
     pub connect: Vec<String>,
-    /// Multicast + gossip scouting (compose); off for tests and explicit endpoints.
-    pub scouting: bool,
+    /// How a process finds peers beyond the endpoints it dials.
+    pub discovery: Discovery,
     /// Optional zenoh JSON5 config file, applied before these settings.
     pub config_file: Option<PathBuf>,
     /// Link lease, the failure-detection time.
@@ -49,7 +49,7 @@ impl Default for NetOptions {
         Self {
             listen: Vec::new(),
             connect: Vec::new(),
-            scouting: false,
+            discovery: Discovery::Off,
             config_file: None,
             lease_ms: 1000,
             lossy_lane: false,
@@ -164,7 +164,7 @@ pub fn zenoh_config(opts: &NetOptions) -> Result<zenoh::Config, NetError> {
     };
     set(&mut c, "mode", r#""peer""#)?;
     transport(&mut c, opts.lease_ms)?;
-    scouting(&mut c, opts.scouting)?;
+    scouting(&mut c, opts.discovery)?;
     links(&mut c, opts)?;
     Ok(c)
 }
@@ -199,18 +199,34 @@ fn transport(c: &mut zenoh::Config, lease_ms: u64) -> Result<(), NetError> {
     set(c, "transport/link/rx/max_message_size", "1048576")
 }
 
-/// Multicast and gossip scouting: on (compose), each pair dialed by one side only; off,
-/// only the explicit endpoints.
-fn scouting(c: &mut zenoh::Config, on: bool) -> Result<(), NetError> {
+/// How a process finds its peers.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Discovery {
+    /// Only the endpoints it dials and those that dial it.
+    #[default]
+    Off,
+    /// Also every peer its sessions tell it about (zenoh's gossip scouting): agents given
+    /// one rendezvous locator (the plant's) learn each other's locators from it and
+    /// connect directly. No multicast: nothing outside the rendezvous's peers is found.
+    Gossip,
+    /// Gossip, and multicast scouting on the LAN (no locator needed where multicast
+    /// reaches: one docker bridge, not host loopback).
+    Multicast,
+}
+
+/// Multicast and gossip scouting: with discovery on, each pair is dialed by one side only
+/// (`greater-zid`); off, only the explicit endpoints.
+fn scouting(c: &mut zenoh::Config, discovery: Discovery) -> Result<(), NetError> {
+    let multicast = discovery == Discovery::Multicast;
     set(
         c,
         "scouting/multicast/enabled",
-        if on { "true" } else { "false" },
+        if multicast { "true" } else { "false" },
     )?;
     // Do not hold `open` for scouting: sessions come up at once, neighbours connect
     // in the background, and readiness is tracked with liveliness tokens instead.
     set(c, "open/return_conditions/connect_scouted", "false")?;
-    if on {
+    if discovery != Discovery::Off {
         // Only one side of each pair dials (mutual dialing + a cut stalls unrelated peers).
         set(
             c,
@@ -265,6 +281,30 @@ mod tests {
             ..NetOptions::default()
         };
         assert!(zenoh_config(&bad).is_err());
+    }
+
+    #[test]
+    fn discovery_sets_multicast_and_gossip_autoconnect() {
+        let get = |d: Discovery, key: &str| {
+            let c = zenoh_config(&NetOptions {
+                discovery: d,
+                ..NetOptions::default()
+            })
+            .unwrap();
+            c.get_json(key).unwrap().replace(char::is_whitespace, "")
+        };
+        let multicast = "scouting/multicast/enabled";
+        let gossip = "scouting/gossip/autoconnect";
+        let strategy = "scouting/gossip/autoconnect_strategy";
+        // Off: explicit endpoints only, gossip connects to nobody.
+        assert_eq!(get(Discovery::Off, multicast), "false");
+        assert!(get(Discovery::Off, gossip).contains("\"peer\":[]"));
+        // Gossip: no multicast; peers learned through a session are dialed, by one side.
+        assert_eq!(get(Discovery::Gossip, multicast), "false");
+        assert!(!get(Discovery::Gossip, gossip).contains("\"peer\":[]"));
+        assert!(get(Discovery::Gossip, strategy).contains("greater-zid"));
+        assert_eq!(get(Discovery::Multicast, multicast), "true");
+        assert!(get(Discovery::Multicast, strategy).contains("greater-zid"));
     }
 
     fn lane(list: &[&str]) -> Vec<String> {
