@@ -656,16 +656,20 @@ impl AgentCore {
     /// the set is in the view (`unreachable`) and on `/metrics`.
     fn report_unreachable(&mut self, now: Duration, out: &mut Vec<Command>) {
         let after = self.unreachable_after;
-        let now_set: Vec<usize> = (0..self.n)
-            .filter(|&j| {
-                self.silent[j].is_some_and(|(since, rounds)| {
-                    rounds >= UNREACHABLE_MIN_ROUNDS && now.saturating_sub(since) >= after
-                })
+        let flagged = |j: &usize| {
+            self.silent[*j].is_some_and(|(since, rounds)| {
+                rounds >= UNREACHABLE_MIN_ROUNDS && now.saturating_sub(since) >= after
             })
-            .collect();
-        if now_set == self.view.unreachable {
+        };
+        // Compared before anything is collected: a round that changes nothing allocates
+        // nothing.
+        if (0..self.n)
+            .filter(flagged)
+            .eq(self.view.unreachable.iter().copied())
+        {
             return;
         }
+        let now_set: Vec<usize> = (0..self.n).filter(flagged).collect();
         let was = std::mem::replace(&mut self.view.unreachable, now_set);
         self.dirty = true;
         let now_set = &self.view.unreachable;
