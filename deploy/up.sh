@@ -2,7 +2,7 @@
 # Brings the compose deployment up: builds netmarl:local (deploy/build-image.sh),
 # writes the compose file for N agents (default 8) and a dashboard token, starts the
 # stack and waits until the dashboard reports every agent alive and the run advancing.
-# Usage: deploy/up.sh [N] [--secure] [--period-ms P] [--lossy-lane on|off]
+# Usage: deploy/up.sh [N] [--secure] [--period-ms P] [--lossy-lane on|off] [--discovery gossip|multicast]
 # (deploy/down.sh [N] [--secure] removes it, volumes included).
 # --period-ms P: the plant ticks every P ms (clock mode). --lossy-lane: every role's
 # `--lossy-lane` (default: the binary's, off). --secure: a fresh key set (netmarl keys) in
@@ -14,7 +14,8 @@ N=8
 SECURE=0
 PERIOD=0
 LANE=""
-USAGE="usage: deploy/up.sh [N] [--secure] [--period-ms P] [--lossy-lane on|off]"
+DISC=off
+USAGE="usage: deploy/up.sh [N] [--secure] [--period-ms P] [--lossy-lane on|off] [--discovery gossip|multicast]"
 while [ $# -gt 0 ]; do
   case "$1" in
     --secure) SECURE=1 ;;
@@ -24,6 +25,9 @@ while [ $# -gt 0 ]; do
     --lossy-lane)
       [ $# -ge 2 ] && { [ "$2" = on ] || [ "$2" = off ]; } || { echo "$USAGE" >&2; exit 2; }
       LANE="$2"; shift ;;
+    --discovery)
+      [ $# -ge 2 ] && { [ "$2" = gossip ] || [ "$2" = multicast ] || [ "$2" = off ]; } || { echo "$USAGE" >&2; exit 2; }
+      DISC="$2"; shift ;;
     ''|*[!0-9]*) echo "$USAGE" >&2; exit 2 ;;
     *) N="$1" ;;
   esac
@@ -44,6 +48,10 @@ if [ "$SECURE" = 1 ]; then
   # Fresh credentials for every deployment; the CA key is never written.
   ../target/release/netmarl keys --agents "$N" \
     --out generated/keys --mount /keys --force
+elif [ "$DISC" != off ]; then
+  # Every role dials the plant only; the agents and the dashboard find the rest.
+  FILE="generated/docker-compose.$DISC.n$N.yml"
+  ./compose.py --n "$N" --port "$PORT" --discovery "$DISC" --period-ms "$PERIOD" "${LANE_ARGS[@]}" --out "$FILE"
 elif [ "$PERIOD" != 0 ] || [ -n "$LANE" ]; then
   FILE="generated/docker-compose.clock$PERIOD.lane${LANE:-default}.n$N.yml"
   ./compose.py --n "$N" --port "$PORT" --period-ms "$PERIOD" "${LANE_ARGS[@]}" --out "$FILE"
