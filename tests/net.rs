@@ -1499,5 +1499,14 @@ fn an_agent_restarted_on_another_port_is_rediscovered() {
     );
     for (i, a) in c.agents.iter_mut().enumerate() {
         assert!(a.terminate().unwrap().success(), "agent {i} stops cleanly");
+        // Its final state (stdout's last line): the checkpoint written on the way out is
+        // the newest on disk.
+        let out = std::fs::read_to_string(&a.out).unwrap();
+        let last: Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+        assert!(last["checkpoint_round"].is_u64(), "agent {i}: {last}");
+        assert_eq!(
+            last["checkpoint_on_disk"], last["checkpoint_round"],
+            "agent {i}"
+        );
     }
 }

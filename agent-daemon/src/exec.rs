@@ -99,6 +99,8 @@ impl AgentExec {
     /// undeclared later with the other tokens.
     pub(crate) async fn close(self) -> (Result<(), RuntimeError>, Option<LivelinessToken>) {
         let mut first = self.writer.flush().map_err(RuntimeError::from);
+        // Every checkpoint is on disk now: the final view says which is newest.
+        self.status.set_checkpoint_on_disk(self.writer.progress().0);
         for p in self.gossip_pubs.into_values() {
             keep_first(
                 &mut first,

@@ -41,6 +41,14 @@ impl AgentStatus {
         *self.view.lock().expect("view lock") = view;
     }
 
+    /// The newest checkpoint round on disk, into the stored view (the final view, once
+    /// the writer has flushed; during the run the executor sets it with each view).
+    pub(crate) fn set_checkpoint_on_disk(&self, round: Option<u64>) {
+        if round.is_some() {
+            self.view.lock().expect("view lock").checkpoint_on_disk = round;
+        }
+    }
+
     /// One round's duration.
     pub(crate) fn observe_round(&self, seconds: f64) {
         self.round_seconds.observe(seconds);
