@@ -88,6 +88,30 @@ impl AgentStatus {
     }
 }
 
+/// The agent's gauges: its degree, its unreachable neighbours, its checkpoint on disk.
+fn gauges(reg: &mut Registry, v: &AgentView) {
+    gauge(
+        reg,
+        "netmarl_agent_degree",
+        "Intended degree last round",
+        v.degree as i64,
+    );
+    gauge(
+        reg,
+        "netmarl_agent_unreachable_neighbours",
+        "Intended neighbours the plant hears act whose gossip does not reach this agent",
+        v.unreachable.len() as i64,
+    );
+    if let Some(round) = v.checkpoint_on_disk {
+        gauge(
+            reg,
+            "netmarl_agent_checkpoint_on_disk_round",
+            "Round of the newest checkpoint on disk (what a kill -9 resumes from)",
+            round as i64,
+        );
+    }
+}
+
 impl runtime::http::Status for AgentStatus {
     fn state_json(&self) -> String {
         serde_json::to_string(&self.view()).expect("view serialises")
@@ -137,26 +161,7 @@ impl runtime::http::Status for AgentStatus {
         ] {
             counter(reg, &format!("netmarl_agent_{name}"), help, value);
         }
-        gauge(
-            reg,
-            "netmarl_agent_degree",
-            "Intended degree last round",
-            v.degree as i64,
-        );
-        gauge(
-            reg,
-            "netmarl_agent_unreachable_neighbours",
-            "Intended neighbours the plant hears act whose gossip does not reach this agent",
-            v.unreachable.len() as i64,
-        );
-        if let Some(round) = v.checkpoint_on_disk {
-            gauge(
-                reg,
-                "netmarl_agent_checkpoint_on_disk_round",
-                "Round of the newest checkpoint on disk (what a kill -9 resumes from)",
-                round as i64,
-            );
-        }
+        gauges(reg, &v);
         let rejected = Family::<Vec<(String, String)>, Counter<u64>>::default();
         for (reason, count) in rejected_by_reason {
             rejected
