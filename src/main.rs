@@ -9,7 +9,7 @@ use std::io::IsTerminal;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
-use netmarl::roles::{agent, dashboard, healthcheck, plant, sim};
+use netmarl::roles::{agent, dashboard, healthcheck, plant, router, sim};
 use netmarl::{bench, bench_core, keys, replicate, up};
 
 /// Fully decentralized networked actor-critic (Zhang, Yang & Başar, CDC 2018).
@@ -30,6 +30,9 @@ enum Command {
     Agent(agent::AgentArgs),
     /// Run the dashboard: REST API, Prometheus metrics, history and the live page.
     Dashboard(dashboard::DashboardArgs),
+    /// Run a zenoh router (no run state): agents of a site dial it, sites' routers dial
+    /// each other; serves /healthz, /metrics and /state.
+    Router(router::RouterArgs),
     /// Simulate a run spec fault-free (the reference of the chaos suite); prints JSON.
     Sim(sim::SimArgs),
     /// Generate a run's credentials: a CA, a certificate, key and password per role, and
@@ -64,6 +67,7 @@ fn main() -> ExitCode {
         Command::Plant(args) => plant::plant(args),
         Command::Agent(args) => agent::agent(args),
         Command::Dashboard(args) => dashboard::dashboard(args),
+        Command::Router(args) => router::router(args),
         Command::Healthcheck(args) => healthcheck::healthcheck(args),
         Command::Sim(args) => sim::sim(args),
         Command::Keys(args) => keys::run(args),

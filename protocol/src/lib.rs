@@ -13,7 +13,7 @@ pub mod view;
 pub mod wire;
 
 pub use keys::Keys;
-pub use net::{NetOptions, SpecError, fetch_spec, zenoh_config};
+pub use net::{NetOptions, SpecError, fetch_spec, router_config, zenoh_config};
 pub use view::{AgentView, Counters, EdgeCounters, decode_state};
 pub use wire::{
     ActionMsg, BadSpec, Command, ControlReply, ControlRequest, Deadlines, GossipMsg,

@@ -2,8 +2,11 @@
 //! was measured here that chose it.
 //!
 //! Precedence: zenoh defaults < `--config FILE` < the settings below < explicit
-//! `listen` / `connect` endpoints. Every process is a **peer** (peers never relay in
-//! zenoh 1.10, so "who I heard from" is "who I have a direct session with").
+//! `listen` / `connect` endpoints. The plant, the agents and the dashboard are **peers**
+//! (peers never relay in zenoh 1.10: without a router, "who I heard from" is "who I have
+//! a direct session with"); `netmarl router` is a zenoh **router** ([`router_config`]),
+//! which forwards between the nodes that dial it and the routers it dials, so with one
+//! in the path a message heard may have crossed it: heard is still heard.
 //!
 //! **The lossy lane** ([`NetOptions::lossy_lane`], off by default: zenoh 1.10's UDP
 //! listener can stop reading for good after a process stall; ARCHITECTURE.md, "What
@@ -153,8 +156,22 @@ fn endpoints(list: &[String]) -> String {
     format!("[{}]", quoted.join(","))
 }
 
-/// Builds the zenoh config of one process.
+/// Builds the zenoh config of one process (a peer: plant, agent, dashboard).
 pub fn zenoh_config(opts: &NetOptions) -> Result<zenoh::Config, NetError> {
+    config(opts, "peer")
+}
+
+/// Builds the config of `netmarl router`: a zenoh **router**, the one kind of node that
+/// forwards other nodes' messages. Same lease, queues and endpoints as a peer; it never
+/// dials a node it only heard of through gossip (`scouting/gossip/autoconnect` of a router
+/// is empty by zenoh's default and stays so), so the routers of two sites meet only
+/// through their explicit `connect` endpoints, while the peers dialing one router learn
+/// each other's locators from it when they run with discovery.
+pub fn router_config(opts: &NetOptions) -> Result<zenoh::Config, NetError> {
+    config(opts, "router")
+}
+
+fn config(opts: &NetOptions, mode: &str) -> Result<zenoh::Config, NetError> {
     let mut c = match &opts.config_file {
         Some(path) => zenoh::Config::from_file(path).map_err(|e| NetError {
             key: path.display().to_string(),
@@ -162,7 +179,7 @@ pub fn zenoh_config(opts: &NetOptions) -> Result<zenoh::Config, NetError> {
         })?,
         None => zenoh::Config::default(),
     };
-    set(&mut c, "mode", r#""peer""#)?;
+    set(&mut c, "mode", &format!("{mode:?}"))?;
     transport(&mut c, opts.lease_ms)?;
     scouting(&mut c, opts.discovery)?;
     links(&mut c, opts)?;
@@ -194,6 +211,16 @@ fn transport(c: &mut zenoh::Config, lease_ms: u64) -> Result<(), NetError> {
         c,
         "transport/link/tx/queue/congestion_control/drop/wait_before_drop",
         "20000",
+    )?;
+    // A message that must not be dropped (declarations, liveliness, queries) waits this
+    // long for room on its link before zenoh closes the link: a lease, like any other sign
+    // of a dead link. zenoh's 5 s default, measured on the two-site stack: with the WAN
+    // cut, router-a's forwarding to router-b blocked for 5 s, stalling what router-a
+    // relays for every other node too, and the plant saw site b gone only after 9.8 s.
+    set(
+        c,
+        "transport/link/tx/queue/congestion_control/block/wait_before_close",
+        &(lease_ms * 1000).to_string(),
     )?;
     // Nothing legitimate is near this size; the 1 GiB default invites memory exhaustion.
     set(c, "transport/link/rx/max_message_size", "1048576")
@@ -237,6 +264,14 @@ fn scouting(c: &mut zenoh::Config, discovery: Discovery) -> Result<(), NetError>
             c,
             "scouting/gossip/autoconnect_strategy",
             r#"{peer: {to_router: "always", to_peer: "greater-zid"}}"#,
+        )?;
+        // Peers learned by gossip are dialed, routers are not: a site's agents dial their
+        // own router by its endpoint, and a router of another site that gossip names is
+        // for that router to reach (zenoh's default would have every agent try it).
+        set(
+            c,
+            "scouting/gossip/autoconnect",
+            r#"{router: [], peer: ["peer"]}"#,
         )?;
     } else {
         // Gossip stays on (zenoh warns without it) but connects to nobody: endpoints are explicit.
@@ -301,10 +336,29 @@ mod tests {
         assert!(get(Discovery::Off, gossip).contains("\"peer\":[]"));
         // Gossip: no multicast; peers learned through a session are dialed, by one side.
         assert_eq!(get(Discovery::Gossip, multicast), "false");
-        assert!(!get(Discovery::Gossip, gossip).contains("\"peer\":[]"));
+        assert!(get(Discovery::Gossip, gossip).contains("\"peer\":[\"peer\"]"));
         assert!(get(Discovery::Gossip, strategy).contains("greater-zid"));
         assert_eq!(get(Discovery::Multicast, multicast), "true");
         assert!(get(Discovery::Multicast, strategy).contains("greater-zid"));
+    }
+
+    #[test]
+    fn a_router_config_is_a_router_that_dials_only_its_endpoints() {
+        for discovery in [Discovery::Off, Discovery::Gossip] {
+            let c = router_config(&NetOptions {
+                listen: vec!["tcp/127.0.0.1:0".into()],
+                connect: vec!["tcp/127.0.0.1:7447".into()],
+                discovery,
+                ..NetOptions::default()
+            })
+            .unwrap();
+            let get = |key: &str| c.get_json(key).unwrap().replace(char::is_whitespace, "");
+            assert_eq!(get("mode"), "\"router\"");
+            assert!(get("connect/endpoints").contains("tcp/127.0.0.1:7447"));
+            // A router learns the other sites' peers through gossip but never dials them.
+            assert!(get("scouting/gossip/autoconnect").contains("\"router\":[]"));
+            assert_eq!(get("transport/link/tx/lease"), "1000");
+        }
     }
 
     fn lane(list: &[&str]) -> Vec<String> {

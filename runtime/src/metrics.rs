@@ -8,7 +8,7 @@ use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
-use prometheus_client::registry::Registry;
+pub use prometheus_client::registry::Registry;
 
 /// The content type of what [`render`] writes (prometheus-client writes OpenMetrics:
 /// counters end in `_total` and the text ends in `# EOF`).
@@ -33,6 +33,17 @@ pub fn gauge_f64(reg: &mut Registry, name: &str, help: &str, value: f64) {
     let g = Gauge::<f64, std::sync::atomic::AtomicU64>::default();
     g.set(value);
     reg.register(name, help, g);
+}
+
+/// Registers one integer gauge per value of `label`: `values` as `(label value, gauge)`.
+pub fn gauges_by(reg: &mut Registry, name: &str, help: &str, label: &str, values: &[(&str, i64)]) {
+    let family = Family::<Vec<(String, String)>, Gauge>::default();
+    for (value, g) in values {
+        family
+            .get_or_create(&vec![(label.to_owned(), (*value).to_owned())])
+            .set(*g);
+    }
+    reg.register(name, help, family);
 }
 
 /// A histogram of durations in seconds: 0.5 ms to ~4 s in powers of two.

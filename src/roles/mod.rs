@@ -1,5 +1,5 @@
-//! The single-role subcommands: `netmarl plant`, `agent`, `dashboard`, `sim` and
-//! `healthcheck`. Each module turns its flags into the role's options and runs it; the
+//! The single-role subcommands: `netmarl plant`, `agent`, `dashboard`, `router`, `sim`
+//! and `healthcheck`. Each module turns its flags into the role's options and runs it; the
 //! roles themselves live in `env-sim`, `agent-daemon` and `dashboard`.
 
 use anyhow::{Context, Result};
@@ -8,6 +8,7 @@ pub mod agent;
 pub mod dashboard;
 pub mod healthcheck;
 pub mod plant;
+pub mod router;
 mod signal;
 pub mod sim;
 
