@@ -1,20 +1,28 @@
 #!/usr/bin/env bash
 # Removes the compose deployment: containers, network and volumes (checkpoints, history).
-# Usage: deploy/down.sh [N] [--secure]
+# Usage: deploy/down.sh [N] [--secure | --sites 2]
 set -euo pipefail
 cd "$(dirname "$0")"
 N=8
 SECURE=0
-for arg in "$@"; do
-  case "$arg" in
+SITES=1
+while [ $# -gt 0 ]; do
+  case "$1" in
     --secure) SECURE=1 ;;
-    ''|*[!0-9]*) echo "usage: deploy/down.sh [N] [--secure]" >&2; exit 2 ;;
-    *) N="$arg" ;;
+    --sites)
+      [ $# -ge 2 ] && { [ "$2" = 1 ] || [ "$2" = 2 ]; } || { echo "usage: deploy/down.sh [N] [--secure | --sites 2]" >&2; exit 2; }
+      SITES="$2"; shift ;;
+    ''|*[!0-9]*) echo "usage: deploy/down.sh [N] [--secure | --sites 2]" >&2; exit 2 ;;
+    *) N="$1" ;;
   esac
+  shift
 done
 PROJECT="${NETMARL_PROJECT:-netmarl}"
 mkdir -p generated
-if [ "$SECURE" = 1 ]; then
+if [ "$SITES" = 2 ]; then
+  FILE="generated/docker-compose.sites2.n$N.yml"
+  [ -f "$FILE" ] || ./compose.py --n "$N" --sites 2 --out "$FILE"
+elif [ "$SECURE" = 1 ]; then
   FILE="generated/docker-compose.secure.n$N.yml"
   [ -f "$FILE" ] || ./compose.py --n "$N" --secure --out "$FILE"
 else

@@ -2,12 +2,14 @@
 # Brings the compose deployment up: builds netmarl:local (deploy/build-image.sh),
 # writes the compose file for N agents (default 8) and a dashboard token, starts the
 # stack and waits until the dashboard reports every agent alive and the run advancing.
-# Usage: deploy/up.sh [N] [--secure] [--period-ms P] [--lossy-lane on|off] [--discovery gossip|multicast]
-# (deploy/down.sh [N] [--secure] removes it, volumes included).
+# Usage: deploy/up.sh [N] [--secure] [--period-ms P] [--lossy-lane on|off] [--discovery gossip|multicast] [--sites 2]
+# (deploy/down.sh [N] [--secure | --sites 2] removes it, volumes included).
 # --period-ms P: the plant ticks every P ms (clock mode). --lossy-lane: every role's
 # `--lossy-lane` (default: the binary's, off). --secure: a fresh key set (netmarl keys) in
 # generated/keys, QUIC endpoints, every service on its role's config (mutual TLS,
-# user/password, default-deny ACL).
+# user/password, default-deny ACL). --sites 2: two sites (a docker network each), one
+# `netmarl router` per site and a WAN network between the routers only; every role dials
+# its site's router and finds its site's peers by gossip (plant and dashboard at site a).
 set -euo pipefail
 cd "$(dirname "$0")"
 N=8
@@ -15,7 +17,8 @@ SECURE=0
 PERIOD=0
 LANE=""
 DISC=off
-USAGE="usage: deploy/up.sh [N] [--secure] [--period-ms P] [--lossy-lane on|off] [--discovery gossip|multicast]"
+SITES=1
+USAGE="usage: deploy/up.sh [N] [--secure] [--period-ms P] [--lossy-lane on|off] [--discovery gossip|multicast] [--sites 2]"
 while [ $# -gt 0 ]; do
   case "$1" in
     --secure) SECURE=1 ;;
@@ -28,6 +31,9 @@ while [ $# -gt 0 ]; do
     --discovery)
       [ $# -ge 2 ] && { [ "$2" = gossip ] || [ "$2" = multicast ] || [ "$2" = off ]; } || { echo "$USAGE" >&2; exit 2; }
       DISC="$2"; shift ;;
+    --sites)
+      [ $# -ge 2 ] && { [ "$2" = 1 ] || [ "$2" = 2 ]; } || { echo "$USAGE" >&2; exit 2; }
+      SITES="$2"; shift ;;
     ''|*[!0-9]*) echo "$USAGE" >&2; exit 2 ;;
     *) N="$1" ;;
   esac
@@ -42,7 +48,11 @@ mkdir -p generated
 FILE="generated/docker-compose.n$N.yml"
 LANE_ARGS=()
 [ -n "$LANE" ] && LANE_ARGS=(--lossy-lane "$LANE")
-if [ "$SECURE" = 1 ]; then
+if [ "$SITES" = 2 ]; then
+  { [ "$SECURE" = 0 ] && [ "$DISC" = off ] && [ -z "$LANE" ]; } || { echo "error: --sites 2 takes none of --secure, --discovery, --lossy-lane" >&2; exit 2; }
+  FILE="generated/docker-compose.sites2.n$N.yml"
+  ./compose.py --n "$N" --port "$PORT" --sites 2 --period-ms "$PERIOD" --out "$FILE"
+elif [ "$SECURE" = 1 ]; then
   FILE="generated/docker-compose.secure.n$N.yml"
   ./compose.py --n "$N" --port "$PORT" --secure "${LANE_ARGS[@]}" --out "$FILE"
   # Fresh credentials for every deployment; the CA key is never written.
@@ -68,7 +78,7 @@ if [ ! -s generated/dashboard.token ]; then
   head -c 16 /dev/urandom | od -An -tx1 | tr -d ' \n' > generated/dashboard.token
 fi
 printf 'NETMARL_DASHBOARD_TOKEN=%s\n' "$(cat generated/dashboard.token)" > generated/env
-echo "up: $FILE (project $PROJECT, N = $N$([ "$SECURE" = 1 ] && echo ', secure')$([ "$PERIOD" != 0 ] && echo ", clock $PERIOD ms"))"
+echo "up: $FILE (project $PROJECT, N = $N$([ "$SECURE" = 1 ] && echo ', secure')$([ "$PERIOD" != 0 ] && echo ", clock $PERIOD ms")$([ "$SITES" = 2 ] && echo ', two sites'))"
 docker-compose -p "$PROJECT" -f "$FILE" --env-file generated/env up -d --remove-orphans
 echo "up: waiting for the dashboard to see $N agents alive and the run advancing"
 python3 - "$PORT" "$N" "$PROJECT" <<'PY'
