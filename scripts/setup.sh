@@ -7,7 +7,8 @@
 #  - the dashboard's browser test (tests/py/dashboard_browser.py) drives Debian's
 #    chromium through chromium-driver with selenium, and parses /metrics with
 #    prometheus_client: Debian packages when missing and we are root (CI is), pip
-#    packages from tests/py/requirements.txt.
+#    packages from tests/py/requirements.txt;
+#  - tests/py/zenoh_client.py reads a run's telemetry with eclipse-zenoh (PyPI).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 command -v cargo >/dev/null || { echo "error: cargo not found: install the Rust toolchain (rustup)" >&2; exit 1; }
@@ -32,7 +33,7 @@ if [ ${#missing[@]} -gt 0 ]; then
   fi
 fi
 
-if ! python3 -c "import prometheus_client, selenium" 2>/dev/null; then
+if ! python3 -c "import prometheus_client, selenium, zenoh" 2>/dev/null; then
   echo "setup: installing the Python test clients (tests/py/requirements.txt)"
   python3 -m pip install -q --disable-pip-version-check -r tests/py/requirements.txt
 fi

@@ -4,10 +4,15 @@
 #  1. `cargo test --workspace` (unit, simulator, CLI, multi-process network and
 #     dashboard tests);
 #  2. the dashboard seen from outside: /metrics through prometheus_client's parser and
-#     the page in headless Chromium, with a screenshot in target/ci-artifacts/.
+#     the page in headless Chromium, with a screenshot in target/ci-artifacts/;
+#  3. a standard zenoh client (eclipse-zenoh, PyPI) given only the plant's locator, then
+#     only a router's, reading every agent's telemetry.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ./scripts/setup.sh
 cargo test --workspace --locked "$@"
 echo "=== dashboard: Prometheus parser and headless browser (tests/py/dashboard_browser.py)"
 python3 tests/py/dashboard_browser.py --bin target/debug/netmarl --screenshot target/ci-artifacts/dashboard.png
+echo "=== a standard zenoh client reads the run's telemetry (tests/py/zenoh_client.py)"
+python3 tests/py/zenoh_client.py --bin target/debug/netmarl --mode client
+python3 tests/py/zenoh_client.py --bin target/debug/netmarl --mode client --router
