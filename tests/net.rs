@@ -15,7 +15,7 @@ use marl_core::{Model, NetworkedSim};
 use serde_json::Value;
 
 mod common;
-use common::{Proc, bits, free_ports, http_get, state, wait_for};
+use common::{Proc, bits, free_ports, http_get, state, wait_for, wait_or};
 
 struct Cluster {
     _dir: tempfile::TempDir,
@@ -24,6 +24,9 @@ struct Cluster {
     agents: Vec<Proc>,
     plant_http: SocketAddr,
     agent_http: Vec<SocketAddr>,
+    /// `netmarl router` processes, one per site (none without sites).
+    routers: Vec<Proc>,
+    router_http: Vec<SocketAddr>,
 }
 
 struct ClusterSpec {
@@ -60,6 +63,13 @@ struct ClusterSpec {
     start_timeout_ms: u64,
     /// `--discovery` of every process (`off`: the explicit wiring above).
     discovery: &'static str,
+    /// Sites, each with a `netmarl router` (0: none). With sites, the agents of site k
+    /// (ids `k·n/sites ..`) dial only router k, the plant dials router 0, and router k > 0
+    /// dials router 0; set `discovery: "gossip"`, so a site's roles learn each other from
+    /// their router and hold direct sessions (a zenoh 1.10 router is one more peer among
+    /// the peers that dial it: it forwards between them and other routers, not between
+    /// two of them). Between sites, every message crosses both routers.
+    sites: usize,
 }
 
 impl Default for ClusterSpec {
@@ -82,6 +92,7 @@ impl Default for ClusterSpec {
             plant_only: false,
             start_timeout_ms: 60_000,
             discovery: "off",
+            sites: 0,
         }
     }
 }
@@ -111,7 +122,7 @@ impl ClusterSpec {
         let mut ips: Vec<[u8; 4]> = (0..n).map(ip).collect();
         ips.push([127, 0, 0, 1]);
         ips.dedup();
-        let base = free_ports(&ips, 2 * n as u16 + 2);
+        let base = free_ports(&ips, 2 * n as u16 + 2 + 2 * self.sites as u16);
         let plant_port = base;
         let agent_port = |i: usize| base + 1 + i as u16;
         let plant_http = SocketAddr::from(([127, 0, 0, 1], base + n as u16 + 1));
@@ -183,6 +194,10 @@ impl ClusterSpec {
         plant_args.extend(lane.clone());
         let discovery = [s("--discovery"), s(self.discovery)];
         plant_args.extend(discovery.clone());
+        let (routers, router_http, router_ep) = self.start_routers(&dir, base + 2 * n as u16 + 2);
+        if let Some(first) = router_ep.first() {
+            plant_args.extend([s("--connect"), first.clone()]);
+        }
         let mut agents = Vec::new();
         for i in 0..n {
             // Dial with our own address as source, so OS rules can tell agents apart.
@@ -214,11 +229,15 @@ impl ClusterSpec {
                 s("--lease-ms"),
                 self.lease_ms.to_string(),
             ]);
-            a.extend([
-                s("--connect"),
-                format!("{}{bind}", ep([127, 0, 0, 1], plant_port)),
-            ]);
-            for j in (i + 1..n).filter(|_| !self.plant_only) {
+            if self.sites > 0 {
+                a.extend([s("--connect"), router_ep[i * self.sites / n].clone()]);
+            } else {
+                a.extend([
+                    s("--connect"),
+                    format!("{}{bind}", ep([127, 0, 0, 1], plant_port)),
+                ]);
+            }
+            for j in (i + 1..n).filter(|_| !self.plant_only && self.sites == 0) {
                 a.extend([
                     s("--connect"),
                     format!("{}{bind}", ep(ip(j), agent_port(j))),
@@ -237,7 +256,37 @@ impl ClusterSpec {
             agents,
             plant_http,
             agent_http,
+            routers,
+            router_http,
         }
+    }
+
+    /// Starts one router per site on loopback, on the ports from `base` on (two per site):
+    /// `(processes, HTTP addresses, endpoints)`.
+    fn start_routers(
+        &self,
+        dir: &std::path::Path,
+        base: u16,
+    ) -> (Vec<Proc>, Vec<SocketAddr>, Vec<String>) {
+        if self.sites == 0 {
+            return Default::default();
+        }
+        let endpoint = |k: usize| format!("tcp/127.0.0.1:{}", base + 2 * k as u16);
+        let http: Vec<SocketAddr> = (0..self.sites)
+            .map(|k| SocketAddr::from(([127, 0, 0, 1], base + 2 * k as u16 + 1)))
+            .collect();
+        let procs = (0..self.sites)
+            .map(|k| {
+                let mut a: Vec<String> = vec!["router".into(), "--listen".into(), endpoint(k)];
+                if k > 0 {
+                    a.extend(["--connect".into(), endpoint(0)]);
+                }
+                a.extend(["--http".into(), http[k].to_string()]);
+                a.extend(["--lease-ms".into(), self.lease_ms.to_string()]);
+                Proc::start(a, dir.join(format!("router{k}.log")))
+            })
+            .collect();
+        (procs, http, (0..self.sites).map(endpoint).collect())
     }
 }
 
@@ -1509,4 +1558,142 @@ fn an_agent_restarted_on_another_port_is_rediscovered() {
             "agent {i}"
         );
     }
+}
+
+/// The kinds of node (`peer`, `router`) at the other end of router `k`'s sessions, sorted.
+fn router_sessions(c: &Cluster, k: usize) -> Vec<String> {
+    let Some(st) = state(c.router_http[k]) else {
+        return vec!["(no /state)".into()];
+    };
+    let mut kinds: Vec<String> = st["sessions"]
+        .as_object()
+        .expect("sessions")
+        .values()
+        .map(|v| v["whatami"].as_str().unwrap_or("?").to_owned())
+        .collect();
+    kinds.sort();
+    kinds
+}
+
+/// Two sites, one `netmarl router` each, the second router dialing the first. The plant
+/// and each site's agents dial only their site's router and find their site's peers by
+/// gossip; everything between site 0 (the plant, agents 0 and 1) and site 1 (agents 2 and
+/// 3) crosses both routers (the next test shows there is no other path). The run equals
+/// the simulator bit for bit, which it does only if every intended edge delivered every
+/// round: a relayed message is heard like a direct one.
+#[test]
+fn a_run_across_two_sites_relayed_by_their_routers_equals_the_simulator() {
+    let rounds = 600;
+    let spec = ClusterSpec {
+        n: 4,
+        rounds: Some(rounds),
+        lease_ms: 5000,
+        sites: 2,
+        discovery: "gossip",
+        ..ClusterSpec::default()
+    };
+    let mut c = spec.start();
+    c.wait_round(20, Duration::from_secs(120));
+    // Site 0's router: the plant, agents 0 and 1, and the other router; site 1's: agents
+    // 2 and 3 and the first router.
+    for (k, want) in [
+        (0, vec!["peer", "peer", "peer", "router"]),
+        (1, vec!["peer", "peer", "router"]),
+    ] {
+        wait_or(
+            &format!("router {k}'s sessions {want:?}"),
+            Duration::from_secs(30),
+            || (router_sessions(&c, k) == want).then_some(()),
+            || format!("{:?}; logs:\n{}", router_sessions(&c, k), c.logs()),
+        );
+    }
+    let metrics = http_get(c.router_http[1], "/metrics").expect("router /metrics");
+    for line in [
+        "netmarl_router_sessions{kind=\"router\"} 1",
+        "netmarl_router_sessions{kind=\"peer\"} 2",
+    ] {
+        assert!(metrics.contains(line), "{line} not in\n{metrics}");
+    }
+    assert!(
+        http_get(c.router_http[0], "/healthz").is_some_and(|b| b.contains("ok")),
+        "router /healthz"
+    );
+    let done = c.plant.finish(Duration::from_secs(600));
+    assert_eq!(done["finished"], true, "{done}");
+    assert_eq!(
+        done["missing_actions"], 0,
+        "a fault-free run misses no action"
+    );
+    assert_equals_simulator(&c, &spec.config(), rounds);
+    for (k, r) in c.routers.iter_mut().enumerate() {
+        let status = r.terminate().expect("router running");
+        assert!(status.success(), "router {k} on SIGTERM: {status}");
+        let text = std::fs::read_to_string(&r.out).unwrap();
+        let last: Value = serde_json::from_str(text.lines().last().expect("a final line")).unwrap();
+        assert!(last["sessions_opened"].as_u64().unwrap() >= 3, "{last}");
+    }
+    eprintln!(
+        "two sites, every cross-site message relayed by both routers: 4 agents x {rounds} rounds equal the simulator bit for bit"
+    );
+}
+
+/// A site's router killed with -9 mid-run, then restarted on its endpoint: the site behind
+/// it drops out (the plant runs on with the other site's agents), then rejoins with no
+/// configuration change (the agents' and the routers' dial retries) and learns again.
+#[test]
+fn a_site_router_killed_and_restarted_cuts_its_site_off_then_lets_it_back_in() {
+    let spec = ClusterSpec {
+        n: 4,
+        sites: 2,
+        discovery: "gossip",
+        gossip_deadline_ms: 2000,
+        action_deadline_ms: 3000,
+        ..ClusterSpec::default()
+    };
+    let mut c = spec.start();
+    c.wait_round(30, Duration::from_secs(120));
+    let steps = |c: &Cluster, i: usize| {
+        c.agent_state(i)
+            .and_then(|v| v["steps"].as_u64())
+            .unwrap_or(0)
+    };
+    let alive = |c: &Cluster| -> Vec<u64> {
+        c.plant_state()
+            .map(|v| {
+                v["alive"]
+                    .as_array()
+                    .map(|a| a.iter().filter_map(Value::as_u64).collect())
+                    .unwrap_or_default()
+            })
+            .unwrap_or_default()
+    };
+    c.routers[1].kill9();
+    let cut = Instant::now();
+    wait_for(
+        "the plant to see site 1 gone",
+        Duration::from_secs(30),
+        || (alive(&c) == [0, 1]).then_some(()),
+    );
+    let detected = cut.elapsed();
+    let (round, behind) = (c.plant_round(), [steps(&c, 2), steps(&c, 3)]);
+    c.wait_round(round + 50, Duration::from_secs(60));
+    assert!(
+        steps(&c, 2) <= behind[0] + 1,
+        "agent 2 learned without a path to the plant: {} -> {}",
+        behind[0],
+        steps(&c, 2)
+    );
+    c.routers[1].spawn();
+    let restarted = Instant::now();
+    wait_for("site 1 back and learning", Duration::from_secs(60), || {
+        (alive(&c) == [0, 1, 2, 3]
+            && steps(&c, 2) > behind[0] + 20
+            && steps(&c, 3) > behind[1] + 20)
+            .then_some(())
+    });
+    eprintln!(
+        "router of site 1 killed: the plant saw its agents gone after {:.2} s and ran 50 rounds without them; restarted: both back and 20 steps further after {:.2} s",
+        detected.as_secs_f64(),
+        restarted.elapsed().as_secs_f64()
+    );
 }

@@ -358,6 +358,11 @@ mod tests {
             // A router learns the other sites' peers through gossip but never dials them.
             assert!(get("scouting/gossip/autoconnect").contains("\"router\":[]"));
             assert_eq!(get("transport/link/tx/lease"), "1000");
+            // A link blocked for a lease is closed, like one whose lease expired.
+            assert_eq!(
+                get("transport/link/tx/queue/congestion_control/block/wait_before_close"),
+                "1000000"
+            );
         }
     }
 

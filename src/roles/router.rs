@@ -160,10 +160,12 @@ async fn serve(opts: protocol::NetOptions, http_addr: Option<SocketAddr>) -> Res
     for endpoint in &opts.listen {
         runtime::session::check_free(endpoint)?;
     }
+    // The status server first: /healthz answers from the start.
+    let tracker = Arc::new(Tracker::default());
+    let server = http::serve_status(http_addr, tracker.clone()).await?;
     let session = zenoh::open(protocol::router_config(&opts)?)
         .await
         .zenoh("open the router session")?;
-    let tracker = Arc::new(Tracker::default());
     tracker.view.lock().unwrap_or_else(|p| p.into_inner()).zid =
         session.info().zid().await.to_string();
     let t = tracker.clone();
@@ -182,7 +184,6 @@ async fn serve(opts: protocol::NetOptions, http_addr: Option<SocketAddr>) -> Res
             t.refresh(&s).await;
         }
     });
-    let server = http::serve_status(http_addr, tracker.clone()).await?;
     info!(
         zid = %tracker.snapshot().zid,
         listen = ?opts.listen,
