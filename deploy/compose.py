@@ -2,7 +2,8 @@
 """Writes a docker-compose file (format 2.4, for docker-compose 1.29+) for N agents.
 
 Services: `plant`, `agent-0` … `agent-(N-1)`, `dashboard`, on one bridge network with
-static addresses (chaos rules cut by IP). Wiring is explicit, one dialer per edge: the
+static addresses (chaos rules cut by IP); with --sites 2, two site networks, a
+`netmarl router` on each and a WAN network between the routers (`two_sites` below). Wiring is explicit, one dialer per edge: the
 plant and every agent listen on 7447; agent i dials the plant and every agent j > i; the
 dashboard dials everybody (peers only see direct sessions). With --discovery gossip (or
 multicast) every role dials the plant only and finds the others by zenoh's gossip
@@ -75,7 +76,7 @@ def site_of(i, n):
 
 
 def sites_ip(service, n):
-    """The address of `service` on each network it joins (chaos.py derives the same)."""
+    """The address of `service` on each network it joins (deploy/chaos/sites.py reads it)."""
     if service.startswith("router-"):
         x = service[-1]
         return {f"site-{x}": f"{SITES[x]}.2", "wan": f"{WAN}.{2 if x == 'a' else 3}"}

@@ -30,8 +30,9 @@ enum Command {
     Agent(agent::AgentArgs),
     /// Run the dashboard: REST API, Prometheus metrics, history and the live page.
     Dashboard(dashboard::DashboardArgs),
-    /// Run a zenoh router (no run state): agents of a site dial it, sites' routers dial
-    /// each other; serves /healthz, /metrics and /state.
+    /// Run a zenoh router (no run state): a site's roles dial it (with --discovery gossip),
+    /// and its --connect endpoints are the other sites' routers; serves /healthz, /metrics
+    /// and /state.
     Router(router::RouterArgs),
     /// Simulate a run spec fault-free (the reference of the chaos suite); prints JSON.
     Sim(sim::SimArgs),

@@ -1578,7 +1578,8 @@ fn router_sessions(c: &Cluster, k: usize) -> Vec<String> {
 /// Two sites, one `netmarl router` each, the second router dialing the first. The plant
 /// and each site's agents dial only their site's router and find their site's peers by
 /// gossip; everything between site 0 (the plant, agents 0 and 1) and site 1 (agents 2 and
-/// 3) crosses both routers (the next test shows there is no other path). The run equals
+/// 3) crosses both routers (the next test shows there is no other path: with router 1
+/// down, agents 2 and 3 see no agent of site 0). The run equals
 /// the simulator bit for bit, which it does only if every intended edge delivered every
 /// round: a relayed message is heard like a direct one.
 #[test]
@@ -1652,21 +1653,28 @@ fn a_site_router_killed_and_restarted_cuts_its_site_off_then_lets_it_back_in() {
     };
     let mut c = spec.start();
     c.wait_round(30, Duration::from_secs(120));
+    // Reads that must answer (a missed read is a failure to say so, never a 0).
+    let read =
+        |addr: SocketAddr, what: &str| wait_for(what, Duration::from_secs(10), || state(addr));
     let steps = |c: &Cluster, i: usize| {
-        c.agent_state(i)
-            .and_then(|v| v["steps"].as_u64())
-            .unwrap_or(0)
+        read(c.agent_http[i], &format!("agent {i}'s /state"))["steps"]
+            .as_u64()
+            .expect("steps")
     };
-    let alive = |c: &Cluster| -> Vec<u64> {
-        c.plant_state()
-            .map(|v| {
-                v["alive"]
-                    .as_array()
-                    .map(|a| a.iter().filter_map(Value::as_u64).collect())
-                    .unwrap_or_default()
-            })
-            .unwrap_or_default()
+    let ids = |v: &Value, key: &str| -> Vec<u64> {
+        v[key]
+            .as_array()
+            .expect(key)
+            .iter()
+            .filter_map(Value::as_u64)
+            .collect()
     };
+    let alive = |c: &Cluster| ids(&read(c.plant_http, "the plant's /state"), "alive");
+    wait_for(
+        "every agent alive at the plant",
+        Duration::from_secs(30),
+        || (alive(&c) == [0, 1, 2, 3]).then_some(()),
+    );
     c.routers[1].kill9();
     let cut = Instant::now();
     wait_for(
@@ -1675,14 +1683,28 @@ fn a_site_router_killed_and_restarted_cuts_its_site_off_then_lets_it_back_in() {
         || (alive(&c) == [0, 1]).then_some(()),
     );
     let detected = cut.elapsed();
-    let (round, behind) = (c.plant_round(), [steps(&c, 2), steps(&c, 3)]);
+    let round = read(c.plant_http, "the plant's /state")["round"]
+        .as_u64()
+        .expect("round");
+    let behind = [steps(&c, 2), steps(&c, 3)];
     c.wait_round(round + 50, Duration::from_secs(60));
-    assert!(
-        steps(&c, 2) <= behind[0] + 1,
-        "agent 2 learned without a path to the plant: {} -> {}",
-        behind[0],
-        steps(&c, 2)
-    );
+    for (k, i) in [2, 3].into_iter().enumerate() {
+        let now = steps(&c, i);
+        assert!(
+            now <= behind[k] + 1,
+            "agent {i} learned without a path to the plant: {} -> {now}",
+            behind[k]
+        );
+        // Site 1 has no path to site 0 but its router: no direct session crosses sites.
+        let seen = ids(
+            &read(c.agent_http[i], "a site-1 agent's /state"),
+            "peers_alive",
+        );
+        assert!(
+            !seen.contains(&0) && !seen.contains(&1),
+            "agent {i} still sees site 0 with its router down: {seen:?}"
+        );
+    }
     c.routers[1].spawn();
     let restarted = Instant::now();
     wait_for("site 1 back and learning", Duration::from_secs(60), || {

@@ -96,14 +96,23 @@ def alive(stack):
         return None
 
 
-def steps(stack, ids):
+def steps(stack, ids, tries=5):
+    """Learning steps per agent; None for an agent that did not answer `tries` reads."""
     out = {}
     for i in ids:
-        try:
-            out[i] = stack.agent_state(i)["steps"]
-        except Exception:
-            out[i] = None
+        out[i] = None
+        for _ in range(tries):
+            try:
+                out[i] = stack.agent_state(i)["steps"]
+                break
+            except Exception:
+                time.sleep(0.1)
     return out
+
+
+def deltas(s0, s1):
+    """Per-agent increase, None where either reading is missing."""
+    return {i: (s1[i] - s0[i] if s0[i] is not None and s1[i] is not None else None) for i in s0}
 
 
 class Suite:
@@ -158,9 +167,10 @@ class Suite:
         self.plateau = median_dis(base)
         cross = {}
         for i in range(self.stack.n):
-            for j in (b if i in a else a):
-                d = after[i].get(str(j), {}).get("delivered", 0) - before[i].get(str(j), {}).get("delivered", 0)
-                cross[f"{j}->{i}"] = d
+            other = set(b if i in a else a)
+            for j, e in after[i].items():
+                if int(j) in other:
+                    cross[f"{j}->{i}"] = e["delivered"] - before[i].get(j, {}).get("delivered", 0)
         row["rounds_per_s"] = {"before": round(rounds_per_s(base), 1)}
         row["disagreement_plateau"] = self.plateau
         row["cross_site_delivered"] = cross
@@ -214,19 +224,21 @@ class Suite:
         row["reconnect_s"] = back and round(back, 2)
         row["site_b_learning_again_s"] = learning and round(learning, 2)
         row["rounds_per_s"] = {"before": round(rounds_per_s(base), 1), "during": round(rounds_per_s(during), 1)}
-        row["site_a_steps_during"] = {i: (s_a1[i] or 0) - (s_a0[i] or 0) for i in a}
-        row["site_b_steps_during"] = {i: (s_b1[i] or 0) - (s_b0[i] or 0) for i in b}
+        row["site_a_steps_during"] = deltas(s_a0, s_a1)
+        row["site_b_steps_during"] = deltas(s_b0, s_b1)
         row["disagreement_plateau"] = plateau
         row["disagreement_peak"] = max((s["disagreement"] or 0) for s in during) if during else None
         row["recovery_rounds"], row["recovery_s"] = rec_rounds, rec_s and round(rec_s, 1)
         self.check(row, "site b lost by the plant's liveliness", detected is not None, f"{row['detection_s']} s")
-        least_a = min(row["site_a_steps_during"].values())
-        self.check(row, "site a keeps learning", least_a > 0,
-                   f"least {least_a} steps per site-a agent in {self.hold} s; {row['rounds_per_s']['during']} rounds/s")
-        most_b = max(row["site_b_steps_during"].values())
+        da, db = row["site_a_steps_during"].values(), row["site_b_steps_during"].values()
+        read = None not in da
+        self.check(row, "site a keeps learning", read and min(da) > 0,
+                   f"least {min(da) if read else 'no reading'} steps per site-a agent in {self.hold} s; "
+                   f"{row['rounds_per_s']['during']} rounds/s")
+        read = None not in db
         # A site-b agent finishes the round it was in at the cut; nothing more without a plant.
-        self.check(row, "site b stands still (no path to the plant)", most_b <= 1,
-                   f"most {most_b} steps per site-b agent")
+        self.check(row, "site b stands still (no path to the plant)", read and max(db) <= 1,
+                   f"most {max(db) if read else 'no reading'} steps per site-b agent")
         self.check(row, "site b back in the plant's liveliness", back is not None, f"{row['reconnect_s']} s after the heal")
         self.check(row, "site b learning again", learning is not None, f"{row['site_b_learning_again_s']} s after the heal")
         self.check(row, "disagreement back within 1.5x plateau", rec_rounds is not None,
@@ -248,11 +260,11 @@ class Suite:
         (same command line) and waits until the run has it back: seconds, or None."""
         c = self.stack.container(f"agent-{x}")
         nets = sh("docker", "inspect", "-f", "{{range $k, $v := .NetworkSettings.Networks}}{{$k}} {{end}}", c).split()
-        net = next(n for n in nets if n.endswith("site-b"))
-        before = self.stack.agent_state(x)["steps"]
+        net = next((n for n in nets if n.endswith("site-b")), f"{self.stack.project}_site-b")
+        before = steps(self.stack, [x])[x] or 0
         t0 = time.time()
         sh("docker", "stop", "-t", "20", c)
-        sh("docker", "network", "disconnect", net, c)
+        sh("docker", "network", "disconnect", net, c, check=False)
         sh("docker", "network", "connect", "--ip", new, net, c)
         sh("docker", "start", c)
         self.stack.addr[x] = new
@@ -270,13 +282,19 @@ class Suite:
     def readdress(self, row):
         x = self.stack.site("b")[-1]
         old = self.stack.addr[x]
-        new = f"{SITES['b']}.{200 + x}"
-        found = self._move(x, new)
+        host = 20 + self.stack.n + x  # above every agent's compose address
+        if host > 254:
+            raise RuntimeError(f"no free address above the agents' for N = {self.stack.n}")
+        new = f"{SITES['b']}.{host}"
         row["agent"], row["old_address"], row["new_address"] = x, old, new
-        row["found_again_s"] = found and round(found, 1)
-        self.check(row, f"agent {x} moved {old} -> {new} found again and learning",
-                   found is not None, f"{row['found_again_s']} s from the stop (graceful stop, restore included)")
-        back = self._move(x, old)
+        try:
+            found = self._move(x, new)
+            row["found_again_s"] = found and round(found, 1)
+            self.check(row, f"agent {x} moved {old} -> {new} found again and learning",
+                       found is not None, f"{row['found_again_s']} s from the stop (graceful stop, restore included)")
+        finally:
+            # Always back to its compose address: a later run (or scenario) expects it there.
+            back = self._move(x, old)
         row["moved_back_s"] = back and round(back, 1)
         self.check(row, f"agent {x} moved back to {old} found again", back is not None, f"{row['moved_back_s']} s")
 
@@ -292,15 +310,20 @@ class Suite:
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--project", default="netmarl")
-    ap.add_argument("--n", type=int, default=8)
-    ap.add_argument("--dashboard-port", type=int, default=18000)
+    ap.add_argument("--project", default=os.environ.get("NETMARL_PROJECT", "netmarl"))
+    ap.add_argument("--n", type=int, default=0, help="agents (default: what the plant's /state says)")
+    ap.add_argument("--dashboard-port", type=int, default=int(os.environ.get("NETMARL_DASHBOARD_PORT", "18000")))
     ap.add_argument("--hold", type=float, default=6.0, help="seconds each fault is held")
     ap.add_argument("--only", default="", help="comma-separated scenarios (healthy always runs)")
     ap.add_argument("--json", default="target/ci-chaos/chaos-sites.json")
     a = ap.parse_args()
     if os.geteuid() != 0:
         sys.exit("error: run as root (nsenter + iptables in the containers' namespaces)")
+    if not a.n:
+        try:
+            a.n = get_json(f"http://{sites_ip('plant', 0)['site-a']}:8080/state")["n"]
+        except Exception as e:
+            sys.exit(f"error: cannot read N from the plant ({e!r}); is `deploy/up.sh N --sites 2` up? (or pass --n)")
     stack = SitesStack(a.project, a.n, a.dashboard_port)
     suite = Suite(stack, a.hold)
     suite.run(set(filter(None, a.only.split(","))))

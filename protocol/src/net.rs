@@ -5,8 +5,9 @@
 //! `listen` / `connect` endpoints. The plant, the agents and the dashboard are **peers**
 //! (peers never relay in zenoh 1.10: without a router, "who I heard from" is "who I have
 //! a direct session with"); `netmarl router` is a zenoh **router** ([`router_config`]),
-//! which forwards between the nodes that dial it and the routers it dials, so with one
-//! in the path a message heard may have crossed it: heard is still heard.
+//! which forwards between the peers of its site and the other routers (not between two
+//! of its own peers), so a message heard from another site has crossed the routers:
+//! heard is still heard.
 //!
 //! **The lossy lane** ([`NetOptions::lossy_lane`], off by default: zenoh 1.10's UDP
 //! listener can stop reading for good after a process stall; ARCHITECTURE.md, "What

@@ -1,9 +1,12 @@
 //! `netmarl router`: a zenoh router in the netmarl binary (the zenoh crate opened in
-//! router mode: no separate program to install), for deployments where not every pair of
-//! nodes can hold a direct session: a site whose agents dial one router, two sites whose
-//! routers dial each other. Peers never relay in zenoh 1.10; a router does, so an agent's
-//! gossip reaches a neighbour through it, and what arrives is counted as heard, relayed
-//! or not (ARCHITECTURE.md, "Routers and sites").
+//! router mode: no separate program to install), for agents at more than one site: each
+//! site's roles dial their site's router, and the routers dial each other. Peers never
+//! relay in zenoh 1.10; a router forwards between the peers of its site and the other
+//! routers, so gossip reaches a neighbour at the other site through both routers, and what
+//! arrives is counted as heard, relayed or not. It does not forward between two peers of
+//! its own site: a site's roles still need direct sessions, which they make with
+//! `--discovery gossip` and the router as the rendezvous (ARCHITECTURE.md, "Routers and
+//! sites").
 //!
 //! It runs no round and holds no run state: it serves `/healthz`, `/metrics` (sessions by
 //! kind of node, links, sessions opened and closed) and `/state` (its zenoh id and every
@@ -157,8 +160,9 @@ pub fn router(args: RouterArgs) -> Result<ExitCode> {
 }
 
 async fn serve(opts: protocol::NetOptions, http_addr: Option<SocketAddr>) -> Result<RouterView> {
-    for endpoint in &opts.listen {
-        runtime::session::check_free(endpoint)?;
+    // The same preflight as the other roles': each listen endpoint and its lane companion.
+    for endpoint in protocol::net::lane_endpoints(&opts.listen, opts.lossy_lane) {
+        runtime::session::check_free(&endpoint)?;
     }
     // The status server first: /healthz answers from the start.
     let tracker = Arc::new(Tracker::default());
