@@ -112,8 +112,9 @@ def main():
         deadline = time.time() + a.timeout
         while time.time() < deadline:
             with lock:
-                done = len(telemetry) == a.n and len(status) >= 2 and \
-                    status[-1].get("round", 0) > status[0].get("round", 0)
+                # A stream, not one sample: 10 messages from every agent, 10 rounds of status.
+                done = len(telemetry) == a.n and all(len(v) >= 10 for v in telemetry.values()) \
+                    and len(status) >= 2 and status[-1].get("round", 0) >= status[0].get("round", 0) + 10
             if done:
                 break
             for p in procs:
@@ -131,8 +132,10 @@ def main():
             sys.exit(f"FAIL: malformed telemetry: {problems[:5]}")
         if len(heard) != a.n:
             sys.exit(f"FAIL: telemetry from agents {sorted(heard)} of {a.n} within {a.timeout} s; logs in {tmp}")
-        if len(rounds) < 2 or not rounds[-1] > rounds[0]:
-            sys.exit(f"FAIL: plant status rounds {rounds[:3]}…: not advancing")
+        if min(heard.values()) < 10:
+            sys.exit(f"FAIL: fewer than 10 telemetry messages from some agent within {a.timeout} s: {heard}")
+        if len(rounds) < 2 or rounds[-1] < rounds[0] + 10:
+            sys.exit(f"FAIL: plant status rounds {rounds[:3]}…{rounds[-1:]}: not advancing 10 rounds")
         if len(tokens) != a.n:
             sys.exit(f"FAIL: liveliness tokens {tokens}, expected {a.n}")
         print(f"ok: eclipse-zenoh {a.mode} given only {'a router' if a.router else 'the plant'}'s locator: "
