@@ -334,6 +334,21 @@ fn vec_bits(xs: impl IntoIterator<Item = f64>) -> Vec<u64> {
     xs.into_iter().map(f64::to_bits).collect()
 }
 
+impl Cluster {
+    /// Waits for the plant to finish `spec.rounds` and asserts a fault-free run: finished,
+    /// no action missing, every agent equal to the simulator bit for bit.
+    fn finish_equal_to_simulator(&mut self, spec: &ClusterSpec) {
+        let rounds = spec.rounds.expect("a run with a round limit");
+        let done = self.plant.finish(Duration::from_secs(600));
+        assert_eq!(done["finished"], true, "{done}");
+        assert_eq!(
+            done["missing_actions"], 0,
+            "a fault-free run misses no action"
+        );
+        assert_equals_simulator(self, &spec.config(), rounds);
+    }
+}
+
 fn assert_equals_simulator(c: &Cluster, cfg: &RunConfig, rounds: u64) {
     let mut sim = NetworkedSim::new(Model::new(cfg.clone()).unwrap());
     for _ in 0..rounds {
@@ -379,13 +394,7 @@ fn a_fault_free_networked_run_is_bit_identical_to_the_simulator() {
         };
         let mut c = spec.start();
         let started = Instant::now();
-        let done = c.plant.finish(Duration::from_secs(600));
-        assert_eq!(done["finished"], true, "{done}");
-        assert_eq!(
-            done["missing_actions"], 0,
-            "a fault-free run misses no action"
-        );
-        assert_equals_simulator(&c, &spec.config(), 2000);
+        c.finish_equal_to_simulator(&spec);
         eprintln!(
             "{critic}: 8 agents x 2000 rounds in separate processes equal the simulator bit for bit ({:.1} s)",
             started.elapsed().as_secs_f64()
@@ -412,13 +421,7 @@ fn a_metropolis_weighted_run_of_agents_that_dial_only_the_plant_equals_the_simul
         ..ClusterSpec::default()
     };
     let mut c = spec.start();
-    let done = c.plant.finish(Duration::from_secs(600));
-    assert_eq!(done["finished"], true, "{done}");
-    assert_eq!(
-        done["missing_actions"], 0,
-        "a fault-free run misses no action"
-    );
-    assert_equals_simulator(&c, &spec.config(), rounds);
+    c.finish_equal_to_simulator(&spec);
     // The rule really is Metropolis: some agent's weights differ from uniform 1/(d+1).
     let uneven = (0..spec.n).any(|i| {
         let st = c.agent_state(i).unwrap();
@@ -1619,13 +1622,7 @@ fn a_run_across_two_sites_relayed_by_their_routers_equals_the_simulator() {
         http_get(c.router_http[0], "/healthz").is_some_and(|b| b.contains("ok")),
         "router /healthz"
     );
-    let done = c.plant.finish(Duration::from_secs(600));
-    assert_eq!(done["finished"], true, "{done}");
-    assert_eq!(
-        done["missing_actions"], 0,
-        "a fault-free run misses no action"
-    );
-    assert_equals_simulator(&c, &spec.config(), rounds);
+    c.finish_equal_to_simulator(&spec);
     for (k, r) in c.routers.iter_mut().enumerate() {
         let status = r.terminate().expect("router running");
         assert!(status.success(), "router {k} on SIGTERM: {status}");

@@ -26,7 +26,8 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from chaos import (Sampler, get_json, log, median_dis, recovery, rounds_per_s, sh)  # noqa: E402
+import chaos  # noqa: E402
+from chaos import get_json, log, median_dis, recovery, rounds_per_s, sh  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 from compose import SITES, WAN, site_of, sites_ip  # noqa: E402
@@ -34,25 +35,16 @@ from compose import SITES, WAN, site_of, sites_ip  # noqa: E402
 CHAIN = "NETMARL_SITES"
 
 
-class SitesStack:
+class SitesStack(chaos.Stack):
+    """chaos.py's stack (containers, namespaces, iptables) at the two-site addresses."""
+
     def __init__(self, project, n, port):
-        self.project, self.n, self.port = project, n, port
+        super().__init__(project, n, port)
         self.addr = {i: list(sites_ip(f"agent-{i}", n).values())[0] for i in range(n)}
         self.plant_ip = sites_ip("plant", n)["site-a"]
 
     def site(self, x):
         return [i for i in range(self.n) if site_of(i, self.n) == x]
-
-    def container(self, service):
-        out = sh("docker", "ps", "-a", "-q",
-                 "-f", f"label=com.docker.compose.project={self.project}",
-                 "-f", f"label=com.docker.compose.service={service}")
-        if not out:
-            raise RuntimeError(f"no container for service {service} in project {self.project}")
-        return out.splitlines()[0]
-
-    def pid(self, service):
-        return sh("docker", "inspect", "-f", "{{.State.Pid}}", self.container(service))
 
     def agent_state(self, i):
         return get_json(f"http://{self.addr[i]}:8080/state")
@@ -63,28 +55,25 @@ class SitesStack:
     def router_state(self, x):
         return get_json(f"http://{sites_ip(f'router-{x}', self.n)[f'site-{x}']}:8080/state")
 
-    def ipt(self, service, *rule):
-        sh("nsenter", "-t", self.pid(service), "-n", "iptables", "-w", *rule)
-
     def cut_wan(self):
         """Drops everything between the two routers' WAN addresses, in router-b."""
         peer = sites_ip("router-a", self.n)["wan"]
         for hook, flag in (("INPUT", "-s"), ("OUTPUT", "-d")):
             chain = f"{CHAIN}_{hook}"
             try:
-                self.ipt("router-b", "-N", chain)
+                self.iptables("router-b", "-N", chain)
             except RuntimeError:
                 pass  # exists from an earlier cut
             try:
-                self.ipt("router-b", "-C", hook, "-j", chain)
+                self.iptables("router-b", "-C", hook, "-j", chain)
             except RuntimeError:
-                self.ipt("router-b", "-I", hook, "-j", chain)
-            self.ipt("router-b", "-A", chain, flag, peer, "-j", "DROP")
+                self.iptables("router-b", "-I", hook, "-j", chain)
+            self.iptables("router-b", "-A", chain, flag, peer, "-j", "DROP")
 
     def heal(self):
         for hook in ("INPUT", "OUTPUT"):
             try:
-                self.ipt("router-b", "-F", f"{CHAIN}_{hook}")
+                self.iptables("router-b", "-F", f"{CHAIN}_{hook}")
             except RuntimeError:
                 pass
 
@@ -110,22 +99,25 @@ def steps(stack, ids, tries=5):
     return out
 
 
+def wait_until(cond, since, timeout, every=0.05):
+    """Seconds from `since` until `cond()` holds, or None after `timeout` seconds."""
+    while time.time() - since < timeout:
+        if cond():
+            return time.time() - since
+        time.sleep(every)
+    return None
+
+
 def deltas(s0, s1):
     """Per-agent increase, None where either reading is missing."""
     return {i: (s1[i] - s0[i] if s0[i] is not None and s1[i] is not None else None) for i in s0}
 
 
-class Suite:
-    def __init__(self, stack, hold):
-        self.stack, self.hold = stack, hold
-        self.sampler = Sampler(stack)
-        self.rows, self.failures = [], []
+class Suite(chaos.Suite):
+    """chaos.py's suite (check, scenario, phase, sampler) with the two-site scenarios."""
 
-    def check(self, row, name, ok, detail):
-        row.setdefault("checks", []).append({"check": name, "ok": bool(ok), "detail": detail})
-        log(f"  check {'PASS' if ok else 'FAIL'}: {name}: {detail}")
-        if not ok:
-            self.failures.append(f"{row['scenario']}: {name}: {detail}")
+    def __init__(self, stack, hold):
+        super().__init__(stack, hold, cycles=0, checkpoint_every=0)
 
     def wait_healthy(self, timeout=90):
         t = time.time()
@@ -139,23 +131,6 @@ class Suite:
                     return time.time() - t
             time.sleep(0.5)
         raise RuntimeError("the two-site deployment did not become healthy")
-
-    def scenario(self, name, fn):
-        log(f"=== scenario {name}")
-        row = {"scenario": name}
-        try:
-            log(f"  healthy ({self.wait_healthy():.1f} s)")
-            fn(row)
-        except Exception as e:  # a scenario that cannot run is a failure, not a crash
-            self.check(row, "scenario ran", False, repr(e))
-        finally:
-            self.stack.heal()
-        self.rows.append(row)
-
-    def phase(self, seconds):
-        t0 = time.time()
-        time.sleep(seconds)
-        return self.sampler.window(t0, time.time())
 
     # ---- scenarios ----
 
@@ -193,32 +168,17 @@ class Suite:
         t0 = time.time()
         inject()
         log(f"  {label}")
-        detected = None
-        while time.time() - t0 < 15:
-            if alive(self.stack) == a:
-                detected = time.time() - t0
-                break
-            time.sleep(0.05)
+        detected = wait_until(lambda: alive(self.stack) == a, t0, 15)
         s_a0, s_b0 = steps(self.stack, a), steps(self.stack, b)
         during = self.phase(self.hold)
         s_a1, s_b1 = steps(self.stack, a), steps(self.stack, b)
         t_heal = time.time()
         restore()
         log("  restored")
-        back = None
-        while time.time() - t_heal < 30:
-            if alive(self.stack) == every:
-                back = time.time() - t_heal
-                break
-            time.sleep(0.05)
-        learning = None
+        back = wait_until(lambda: alive(self.stack) == every, t_heal, 30)
         s_b2 = steps(self.stack, b)
-        while time.time() - t_heal < 40:
-            s = steps(self.stack, b)
-            if all(s[i] is not None and s_b2[i] is not None and s[i] > s_b2[i] for i in b):
-                learning = time.time() - t_heal
-                break
-            time.sleep(0.1)
+        learning = wait_until(lambda: all(d is not None and d > 0 for d in deltas(s_b2, steps(self.stack, b)).values()),
+                              t_heal, 40, every=0.1)
         rec_rounds, rec_s = recovery(self.sampler, t_heal, plateau)
         row["detection_s"] = detected and round(detected, 2)
         row["reconnect_s"] = back and round(back, 2)
@@ -268,16 +228,16 @@ class Suite:
         sh("docker", "network", "connect", "--ip", new, net, c)
         sh("docker", "start", c)
         self.stack.addr[x] = new
-        while time.time() - t0 < 60:
+
+        def back():
             try:
                 st = self.stack.agent_state(x)
-                if alive(self.stack) == list(range(self.stack.n)) and st["steps"] > before \
-                        and len(set(st["peers_alive"]) | {x}) == self.stack.n:
-                    return time.time() - t0
             except Exception:
-                pass
-            time.sleep(0.2)
-        return None
+                return False
+            return alive(self.stack) == list(range(self.stack.n)) and st["steps"] > before \
+                and len(set(st["peers_alive"]) | {x}) == self.stack.n
+
+        return wait_until(back, t0, 60, every=0.2)
 
     def readdress(self, row):
         x = self.stack.site("b")[-1]
