@@ -312,11 +312,8 @@ fn round_record(
     stats: &marl_core::RoundStats,
 ) -> serde_json::Value {
     let agents = sim.agents();
-    let mix_disagreement: Vec<Option<f64>> = sim
-        .last_mix()
-        .iter()
-        .map(|m| m.as_ref().map(|m| m.disagreement))
-        .collect();
+    let mix_disagreement: Vec<Option<f64>> =
+        sim.last_mix().map(|m| m.map(|m| m.disagreement)).collect();
     json!({
         "round": round,
         "edges": model.topology.graph(round).edges(),

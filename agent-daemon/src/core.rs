@@ -588,7 +588,8 @@ impl AgentCore {
         let report = self
             .agent
             .mix(&received)
-            .expect("a pending update exists after learning");
+            .expect("a pending update exists after learning")
+            .clone();
         let timed_out = self.record_edges(&wait);
         self.report_unreachable(now, out);
         self.inbox.retain(|(_, r), _| *r > wait.round);

@@ -22,6 +22,7 @@ use crate::config::{ActorKind, MixRule};
 use crate::consensus::{self, Heard};
 use crate::critic::CriticPoint;
 use crate::env::POLICY_FEATURES;
+use crate::linalg;
 use crate::model::Model;
 use crate::policy::{self, Theta};
 use crate::rng::{self, Stream, StreamRng};
@@ -51,15 +52,16 @@ pub struct Action {
     pub eta: f64,
 }
 
-/// The gossip an agent sends to its neighbours after learning in round `round`.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Gossip {
+/// The gossip an agent sends to its neighbours after learning in round `round`
+/// (borrowed from the agent: copy it out to keep it past the next call).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Gossip<'a> {
     /// Round the vector belongs to.
     pub round: u64,
     /// The agent's intended degree this round (Metropolis weights need it).
     pub degree: usize,
     /// `wt_i`, the critic after the local TD step.
-    pub wt: DVector<f64>,
+    pub wt: &'a DVector<f64>,
 }
 
 /// A neighbour's gossip as received.
@@ -118,34 +120,23 @@ struct Memory {
     point: Arc<CriticPoint>,
     a_i: f64,
     reward: f64,
+    /// `psi_i(s)` at the point's state.
+    psi: Theta,
 }
 
-#[derive(Clone, Debug)]
+/// The local update awaiting consensus (its vector is the agent's `wt` buffer).
+#[derive(Clone, Copy, Debug)]
 struct Pending {
     round: u64,
-    wt: DVector<f64>,
-    intended: Vec<usize>,
     degree: usize,
-}
-
-/// Result of one TD step (shared with the centralized baseline).
-pub(crate) struct TdStep {
-    pub delta: f64,
-    pub wt: DVector<f64>,
-    pub mu: f64,
 }
 
 /// A critic beyond this magnitude has diverged: no reward scale of this plant comes near
 /// it, and past it norms overflow long before the numbers turn non-finite.
 pub const DIVERGENCE_LIMIT: f64 = 1e12;
 
-/// Whether a TD step left the sane range (non-finite or beyond [`DIVERGENCE_LIMIT`]).
-pub(crate) fn diverged(td: &TdStep) -> bool {
-    let bad = |x: f64| !x.is_finite() || x.abs() > DIVERGENCE_LIMIT;
-    bad(td.delta) || td.wt.iter().any(|&x| bad(x))
-}
-
-/// TD step (9), (6), (7) at learning step `t`.
+/// TD step (9), (6), (7) at learning step `t`: writes `wt = w + beta * delta * phi(now)`
+/// and returns `delta`, `mu'` and whether it diverged.
 pub(crate) fn td_step(
     model: &Model,
     t: u64,
@@ -154,13 +145,33 @@ pub(crate) fn td_step(
     r: f64,
     now: &CriticPoint,
     next: &CriticPoint,
+    wt: &mut DVector<f64>,
 ) -> TdStep {
-    let beta = model.cfg.beta_w(t);
-    let delta = r - mu + next.q(w) - now.q(w);
+    let beta = model.stepsizes(t).0;
+    let (q_next, q_now) = linalg::dot2(next.phi.as_slice(), now.phi.as_slice(), w.as_slice());
+    let delta = r - mu + q_next - q_now;
     let mu = (1.0 - beta) * mu + beta * r;
-    let mut wt = w.clone();
-    wt.axpy(beta * delta, &now.phi, 1.0);
-    TdStep { delta, wt, mu }
+    let beyond = linalg::add_scaled_checked(
+        wt.as_mut_slice(),
+        w.as_slice(),
+        beta * delta,
+        now.phi.as_slice(),
+        DIVERGENCE_LIMIT,
+    );
+    let diverged = beyond > 0 || delta.is_nan() || delta.abs() > DIVERGENCE_LIMIT;
+    TdStep {
+        delta,
+        mu,
+        diverged,
+    }
+}
+
+/// What a TD step gives back besides `wt`.
+pub(crate) struct TdStep {
+    pub delta: f64,
+    pub mu: f64,
+    /// Whether it left the sane range (non-finite or beyond [`DIVERGENCE_LIMIT`]).
+    pub diverged: bool,
 }
 
 /// What the critic tells the actor about one transition.
@@ -172,31 +183,30 @@ pub(crate) struct Critique<'a> {
 }
 
 /// Actor step (10) for agent `i` at learning step `t`, at the transition's point `now`
-/// where the agent's action was `a_i`.
+/// where the agent's action was `a_i` and its features were `psi = psi_i(now.s)`.
 pub(crate) fn actor_step(
     model: &Model,
     t: u64,
     i: usize,
     theta: &mut Theta,
     now: &CriticPoint,
-    a_i: f64,
+    (a_i, psi): (f64, &Theta),
     critique: Critique<'_>,
 ) {
     let Critique { w, delta } = critique;
     let cfg = &model.cfg;
-    let beta = cfg.beta_theta(t);
-    let psi = policy::psi(&model.env, i, now.s);
-    let eta = policy::mean(theta, &psi);
+    let beta = model.stepsizes(t).1;
+    let eta = policy::mean(theta, psi);
     match cfg.actor {
         ActorKind::Epg => {
             let g = now.dq_da(i, eta, w, cfg.sigma);
-            for (th, p) in theta.iter_mut().zip(&psi) {
+            for (th, p) in theta.iter_mut().zip(psi) {
                 *th += beta * g * p;
             }
         }
         ActorKind::Spg => {
             let g = delta * (a_i - eta) / (cfg.sigma * cfg.sigma);
-            for (th, p) in theta.iter_mut().zip(&psi) {
+            for (th, p) in theta.iter_mut().zip(psi) {
                 *th += beta * g * p;
             }
         }
@@ -229,7 +239,33 @@ pub struct AgentSnapshot {
     pub rng: StreamRng,
 }
 
+/// A received vector accepted for mixing.
+#[derive(Clone, Copy, Debug)]
+struct Used {
+    id: usize,
+    /// Its index in the received list.
+    idx: usize,
+    degree: usize,
+}
+
+/// Buffers a round reuses (sized for N at construction: no allocation in a round).
+#[derive(Clone, Debug)]
+struct Scratch {
+    /// The vectors mixed, in sender-id order.
+    used: Vec<Used>,
+    /// What is known of each of them.
+    heard: Vec<Heard>,
+    /// Sum of `wt_i` and the mixed vectors (the neighbourhood mean times its size).
+    sum: DVector<f64>,
+    /// Clipped copies of received vectors (only with a norm cap) and their senders.
+    clipped: Vec<DVector<f64>>,
+    clipped_ids: Vec<usize>,
+}
+
 /// One agent of the networked actor-critic.
+///
+/// A round allocates nothing: the vectors and lists it works on are owned by the agent and
+/// reused (the robust mixing rules, trimmed mean and median, are the exception).
 #[derive(Clone, Debug)]
 pub struct Agent {
     id: usize,
@@ -242,10 +278,22 @@ pub struct Agent {
     rng: StreamRng,
     /// State the next action is drawn in (`s_{k+1}` after observation k).
     s_now: Option<f64>,
+    /// `psi_i` at the state of the last action, keyed by that state's bits.
+    psi_acted: Option<(u64, Theta)>,
     /// Transition awaiting its next joint action.
     prev: Option<Memory>,
     /// Local update awaiting consensus.
     pending: Option<Pending>,
+    /// The last local update, sent or to send (kept after the consensus step, until the
+    /// next observation, so that neighbours that mix later still read it).
+    sent: Option<Pending>,
+    /// `wt_i` of the last local update (the pending one while `pending` is set).
+    wt: DVector<f64>,
+    /// Intended neighbours of the pending round.
+    intended: Vec<usize>,
+    /// The last consensus step's report.
+    report: MixReport,
+    scratch: Scratch,
     last_td: f64,
     /// Received vectors clipped since this value was built (diagnostics, not state).
     clipped: u64,
@@ -256,20 +304,38 @@ impl Agent {
     pub fn new(model: Arc<Model>, id: usize) -> Self {
         assert!(id < model.cfg.n, "agent id {id} out of range");
         let rng = rng::stream(model.cfg.seed, Stream::Exploration(id));
-        let w = DVector::zeros(model.k);
+        let (n, k) = (model.cfg.n, model.k);
         Self {
             id,
-            model,
             theta: [0.0; POLICY_FEATURES],
-            w,
+            w: DVector::zeros(k),
             mu: 0.0,
             t: 0,
             rng,
             s_now: None,
+            psi_acted: None,
             prev: None,
             pending: None,
+            sent: None,
+            wt: DVector::zeros(k),
+            intended: Vec::with_capacity(n),
+            report: MixReport {
+                weights: Vec::with_capacity(n),
+                missing: Vec::with_capacity(n),
+                ignored: 0,
+                disagreement: 0.0,
+                clipped: 0,
+            },
+            scratch: Scratch {
+                used: Vec::with_capacity(n),
+                heard: Vec::with_capacity(n),
+                sum: DVector::zeros(k),
+                clipped: Vec::new(),
+                clipped_ids: Vec::new(),
+            },
             last_td: 0.0,
             clipped: 0,
+            model,
         }
     }
 
@@ -317,6 +383,7 @@ impl Agent {
         self.s_now = None;
         self.prev = None;
         self.pending = None;
+        self.sent = None;
     }
 
     /// Round 0: the initial state `s_0`.
@@ -324,6 +391,7 @@ impl Agent {
         self.s_now = Some(s0);
         self.prev = None;
         self.pending = None;
+        self.sent = None;
     }
 
     /// Samples this round's action at the current state (one draw of the exploration stream).
@@ -331,7 +399,9 @@ impl Agent {
         let s = self
             .s_now
             .ok_or(AgentError::OutOfSequence("act before any state is known"))?;
-        let eta = policy::mean(&self.theta, &policy::psi(&self.model.env, self.id, s));
+        let psi = policy::psi(&self.model.env, self.id, s);
+        self.psi_acted = Some((s.to_bits(), psi));
+        let eta = policy::mean(&self.theta, &psi);
         Ok(Action {
             a: policy::sample(eta, self.model.cfg.sigma, &mut self.rng),
             eta,
@@ -340,14 +410,15 @@ impl Agent {
 
     /// Observation `obs` with this agent's private reward `r_{k+1}`; `point` must be
     /// `model.point(obs.s, &obs.actions, &obs.means)` and `intended` the intended graph of
-    /// `obs.round`. Returns the gossip to send when a transition completed.
+    /// `obs.round`. Returns the gossip to send when a transition completed (also
+    /// [`Self::gossip`] until the consensus step).
     pub fn observe(
         &mut self,
         obs: &Observation,
         reward: f64,
         point: Arc<CriticPoint>,
         intended: &Graph,
-    ) -> Result<Option<Gossip>, AgentError> {
+    ) -> Result<Option<Gossip<'_>>, AgentError> {
         let n = self.model.cfg.n;
         if obs.actions.len() != n || obs.means.len() != n {
             return Err(AgentError::BadObservation {
@@ -360,10 +431,15 @@ impl Agent {
                 "observation for another state than the one acted in",
             ));
         }
-        let mut gossip = None;
+        self.pending = None;
+        self.sent = None;
         if let Some(prev) = self.prev.take() {
             let t = self.t;
-            let td = td_step(
+            let TdStep {
+                delta,
+                mu,
+                diverged,
+            } = td_step(
                 &self.model,
                 t,
                 &self.w,
@@ -371,8 +447,9 @@ impl Agent {
                 prev.reward,
                 &prev.point,
                 &point,
+                &mut self.wt,
             );
-            if diverged(&td) {
+            if diverged {
                 return Err(AgentError::Diverged(t));
             }
             actor_step(
@@ -381,136 +458,200 @@ impl Agent {
                 self.id,
                 &mut self.theta,
                 &prev.point,
-                prev.a_i,
-                Critique {
-                    w: &self.w,
-                    delta: td.delta,
-                },
+                (prev.a_i, &prev.psi),
+                Critique { w: &self.w, delta },
             );
-            self.mu = td.mu;
-            self.last_td = td.delta;
+            self.mu = mu;
+            self.last_td = delta;
             self.t += 1;
-            let intended = intended.neighbours(self.id).to_vec();
-            let degree = intended.len();
-            gossip = Some(Gossip {
-                round: obs.round,
-                degree,
-                wt: td.wt.clone(),
-            });
+            self.intended.clear();
+            self.intended
+                .extend_from_slice(intended.neighbours(self.id));
             self.pending = Some(Pending {
                 round: obs.round,
-                wt: td.wt,
-                intended,
-                degree,
+                degree: self.intended.len(),
             });
+            self.sent = self.pending;
         }
+        // psi_i at obs.s: the one `act` computed there, unless the agent did not act in it.
+        let psi = match self.psi_acted {
+            Some((bits, psi)) if bits == obs.s.to_bits() => psi,
+            _ => policy::psi(&self.model.env, self.id, obs.s),
+        };
         self.prev = Some(Memory {
             point,
             a_i: obs.actions[self.id],
             reward,
+            psi,
         });
         self.s_now = Some(obs.s_next);
-        Ok(gossip)
+        Ok(self.gossip())
+    }
+
+    /// The gossip of the last local update: set by an observation that completed a
+    /// transition, kept through the consensus step until the next observation.
+    pub fn gossip(&self) -> Option<Gossip<'_>> {
+        self.sent.map(|p| Gossip {
+            round: p.round,
+            degree: p.degree,
+            wt: &self.wt,
+        })
     }
 
     /// Consensus (8) over what was received this round. `N_i(t)` = intended neighbours ∩
     /// senders whose gossip for this round arrived; anything else is ignored, never mixed.
-    /// Without a pending local update (round 0) there is nothing to mix: `Ok(None)`.
-    pub fn mix(&mut self, received: &[Received<'_>]) -> Option<MixReport> {
+    /// Without a pending local update (round 0) there is nothing to mix: `None`.
+    pub fn mix(&mut self, received: &[Received<'_>]) -> Option<&MixReport> {
+        self.mix_with(received.len(), |k| received[k])
+    }
+
+    /// [`Self::mix`] over `count` received vectors, `get(k)` the k-th: the simulator
+    /// passes its agents' buffers this way, without building a list.
+    pub fn mix_with<'r>(
+        &mut self,
+        count: usize,
+        get: impl Fn(usize) -> Received<'r>,
+    ) -> Option<&MixReport> {
         let pending = self.pending.take()?;
-        let (used, ignored) = self.usable(&pending, received);
-        let heard: Vec<Heard> = used
-            .iter()
-            .map(|r| Heard {
-                id: r.id,
-                degree: r.degree,
-            })
-            .collect();
-        let missing = pending
-            .intended
-            .iter()
-            .copied()
-            .filter(|j| heard.binary_search_by_key(j, |h| h.id).is_err())
-            .collect();
-        let row = consensus::weights(self.model.cfg.weights, self.id, pending.degree, &heard);
-        let me = self.id;
-        let clipped = self.clipped_copies(&used);
-        fn pick<'x>(clipped: &'x [(usize, DVector<f64>)], r: &Received<'x>) -> &'x DVector<f64> {
-            clipped
-                .iter()
-                .find(|(id, _)| *id == r.id)
-                .map_or(r.wt, |(_, v)| v)
-        }
-        let mut mean = pending.wt.clone();
-        for r in &used {
-            mean += pick(&clipped, r);
-        }
-        mean /= (used.len() + 1) as f64;
-        let disagreement = (&pending.wt - &mean).norm();
-        self.w = match self.model.cfg.mixing {
-            MixRule::Weighted => consensus::mix(&row, |j| {
-                if j == me {
-                    &pending.wt
-                } else {
-                    used.iter()
-                        .find(|r| r.id == j)
-                        .map(|r| pick(&clipped, r))
-                        .expect("row built from used")
-                }
-            }),
-            MixRule::Trimmed(f) => {
-                let others: Vec<&DVector<f64>> = used.iter().map(|r| pick(&clipped, r)).collect();
-                consensus::trimmed_mean(&pending.wt, &others, f)
-            }
-            MixRule::Median => {
-                let others: Vec<&DVector<f64>> = used.iter().map(|r| pick(&clipped, r)).collect();
-                consensus::median(&pending.wt, &others)
-            }
-        };
-        Some(MixReport {
-            weights: row,
-            missing,
-            ignored,
-            disagreement,
-            clipped: {
-                self.clipped += clipped.len() as u64;
-                clipped.len()
-            },
-        })
-    }
-
-    /// The received vectors `pending`'s round may mix (its round, the critic's dimension,
-    /// an intended neighbour, one per sender), in id order, and how many were ignored.
-    fn usable<'r>(
-        &self,
-        pending: &Pending,
-        received: &[Received<'r>],
-    ) -> (Vec<Received<'r>>, usize) {
-        let mut used: Vec<Received<'r>> = Vec::with_capacity(pending.intended.len());
+        let Self {
+            id: me,
+            model,
+            w,
+            wt,
+            intended,
+            report,
+            scratch,
+            clipped: clipped_total,
+            ..
+        } = self;
+        let me = *me;
+        let k = model.k;
+        // The usable vectors: this round's, of the critic's size, from an intended
+        // neighbour, one per sender; in sender order.
+        let used = &mut scratch.used;
+        used.clear();
         let mut ignored = 0;
-        for r in received {
+        for idx in 0..count {
+            let r = get(idx);
             let ok = r.round == pending.round
-                && r.wt.len() == self.model.k
-                && pending.intended.binary_search(&r.id).is_ok()
+                && r.wt.len() == k
+                && intended.binary_search(&r.id).is_ok()
                 && !used.iter().any(|u| u.id == r.id);
-            if ok { used.push(*r) } else { ignored += 1 }
+            if ok {
+                used.push(Used {
+                    id: r.id,
+                    idx,
+                    degree: r.degree,
+                })
+            } else {
+                ignored += 1
+            }
         }
-        used.sort_unstable_by_key(|r| r.id);
-        (used, ignored)
-    }
-
-    /// Clipped copies of the used vectors over the norm cap, by sender (none in a normal
-    /// run, and none without a cap).
-    fn clipped_copies(&self, used: &[Received<'_>]) -> Vec<(usize, DVector<f64>)> {
-        let Some(c) = self.model.cfg.clip_norm else {
-            return Vec::new();
-        };
-        used.iter()
-            .filter_map(|r| {
+        used.sort_unstable_by_key(|u| u.id);
+        scratch.heard.clear();
+        scratch.heard.extend(used.iter().map(|u| Heard {
+            id: u.id,
+            degree: u.degree,
+        }));
+        let heard = &scratch.heard;
+        // Intended neighbours not heard: both lists are sorted, walk them together.
+        report.missing.clear();
+        let mut h = heard.iter().map(|x| x.id).peekable();
+        for &j in intended.iter() {
+            while h.next_if(|&x| x < j).is_some() {}
+            if h.next_if_eq(&j).is_none() {
+                report.missing.push(j);
+            }
+        }
+        consensus::weights_into(
+            model.cfg.weights,
+            me,
+            pending.degree,
+            heard,
+            &mut report.weights,
+        );
+        // Vectors over the norm cap are mixed as clipped copies (none in a normal run).
+        scratch.clipped_ids.clear();
+        if let Some(c) = model.cfg.clip_norm {
+            for u in used.iter() {
+                let r = get(u.idx);
                 let norm = r.wt.norm();
-                (norm > c).then(|| (r.id, r.wt * (c / norm)))
-            })
-            .collect()
+                if norm > c {
+                    let slot = scratch.clipped_ids.len();
+                    if scratch.clipped.len() == slot {
+                        scratch.clipped.push(DVector::zeros(k));
+                    }
+                    linalg::scale(
+                        scratch.clipped[slot].as_mut_slice(),
+                        c / norm,
+                        r.wt.as_slice(),
+                    );
+                    scratch.clipped_ids.push(r.id);
+                }
+            }
+        }
+        let (clipped, clipped_ids) = (&scratch.clipped, &scratch.clipped_ids);
+        // The k-th used vector, clipped where it was over the cap.
+        let used_vector = |pos: usize| -> &DVector<f64> {
+            let r = get(used[pos].idx);
+            match clipped_ids.iter().position(|&c| c == r.id) {
+                Some(slot) => &clipped[slot],
+                None => r.wt,
+            }
+        };
+        let inv = 1.0 / (used.len() + 1) as f64;
+        report.disagreement = match model.cfg.mixing {
+            MixRule::Weighted => {
+                // The row is in id order and so are the used vectors: walk both. Rows
+                // of up to 16 vectors (degree 15) are listed on the stack.
+                const ON_STACK: usize = 16;
+                let mut own = 0;
+                let mut next = 0;
+                let mut term = |pos: usize, j: usize| -> &[f64] {
+                    if j == me {
+                        own = pos;
+                        wt.as_slice()
+                    } else {
+                        debug_assert_eq!(used[next].id, j, "row and used vectors in step");
+                        next += 1;
+                        used_vector(next - 1).as_slice()
+                    }
+                };
+                let row = &report.weights;
+                if row.len() <= ON_STACK {
+                    let mut terms: [(f64, &[f64]); ON_STACK] = [(0.0, &[]); ON_STACK];
+                    for (pos, &(j, c)) in row.iter().enumerate() {
+                        terms[pos] = (c, term(pos, j));
+                    }
+                    linalg::mix_fused(w.as_mut_slice(), &terms[..row.len()], own, inv)
+                } else {
+                    let terms: Vec<(f64, &[f64])> = row
+                        .iter()
+                        .enumerate()
+                        .map(|(pos, &(j, c))| (c, term(pos, j)))
+                        .collect();
+                    linalg::mix_fused(w.as_mut_slice(), &terms, own, inv)
+                }
+            }
+            MixRule::Trimmed(_) | MixRule::Median => {
+                let others: Vec<&DVector<f64>> = (0..used.len()).map(used_vector).collect();
+                let sum = &mut scratch.sum;
+                sum.copy_from(wt);
+                others
+                    .iter()
+                    .for_each(|v| linalg::add(sum.as_mut_slice(), v.as_slice()));
+                *w = match model.cfg.mixing {
+                    MixRule::Trimmed(f) => consensus::trimmed_mean(wt, &others, f),
+                    _ => consensus::median(wt, &others),
+                };
+                linalg::dist2_scaled(wt.as_slice(), sum.as_slice(), inv)
+            }
+        }
+        .sqrt();
+        report.ignored = ignored;
+        report.clipped = clipped_ids.len();
+        *clipped_total += clipped_ids.len() as u64;
+        Some(report)
     }
 
     /// Whether a local update awaits consensus this round.
@@ -520,10 +661,16 @@ impl Agent {
 
     /// Intended neighbours of the pending round (empty when nothing is pending).
     pub fn pending_neighbours(&self) -> &[usize] {
-        self.pending
-            .as_ref()
-            .map(|p| p.intended.as_slice())
-            .unwrap_or(&[])
+        if self.pending.is_some() {
+            &self.intended
+        } else {
+            &[]
+        }
+    }
+
+    /// The report of the last consensus step (empty before the first).
+    pub fn last_mix(&self) -> &MixReport {
+        &self.report
     }
 
     /// Agent id.
@@ -599,6 +746,7 @@ mod tests {
                 .filter_map(|(i, a)| {
                     a.observe(&obs, -0.1 * i as f64, point.clone(), &graph)
                         .unwrap()
+                        .map(|g| (g.round, g.degree, g.wt.clone()))
                 })
                 .collect();
             s = obs.s_next;
@@ -607,15 +755,15 @@ mod tests {
         let received: Vec<Received<'_>> = last[1..]
             .iter()
             .enumerate()
-            .map(|(k, g)| Received {
+            .map(|(k, (round, degree, wt))| Received {
                 id: k + 1,
-                round: g.round,
-                degree: g.degree,
-                wt: &g.wt,
+                round: *round,
+                degree: *degree,
+                wt,
             })
             .collect();
-        let mean = (&last[0].wt + &last[1].wt + &last[2].wt) / 3.0;
-        let expected = (&last[0].wt - mean).norm();
+        let mean = (&last[0].2 + &last[1].2 + &last[2].2) / 3.0;
+        let expected = (&last[0].2 - mean).norm();
         let report = agents[0].mix(&received).unwrap();
         assert!(expected > 0.0);
         assert!(

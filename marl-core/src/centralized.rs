@@ -7,9 +7,10 @@ use std::sync::Arc;
 
 use nalgebra::DVector;
 
-use crate::agent::{Action, AgentError, Critique, Observation, actor_step, diverged, td_step};
+use crate::agent::{Action, AgentError, Critique, Observation, TdStep, actor_step, td_step};
 use crate::critic::CriticPoint;
 use crate::env::POLICY_FEATURES;
+use crate::features;
 use crate::model::Model;
 use crate::policy::{self, Theta};
 use crate::rng::{self, Stream, StreamRng};
@@ -20,12 +21,19 @@ pub struct Centralized {
     model: Arc<Model>,
     thetas: Vec<Theta>,
     w: DVector<f64>,
+    /// `wt` of the TD step (swapped with `w`).
+    wt: DVector<f64>,
     mu: f64,
     t: u64,
     rngs: Vec<StreamRng>,
     s_now: Option<f64>,
-    /// Transition awaiting its next joint action: point, joint action, averaged reward.
-    prev: Option<(Arc<CriticPoint>, Vec<f64>, f64)>,
+    /// `psi_i` of every agent at the state of the last action, keyed by its bits.
+    psi_acted: (Option<u64>, Vec<Theta>),
+    /// Transition awaiting its next joint action: point, averaged reward; its joint
+    /// action and features are `prev_a` and `prev_psi`.
+    prev: Option<(Arc<CriticPoint>, f64)>,
+    prev_a: Vec<f64>,
+    prev_psi: Vec<Theta>,
 }
 
 impl Centralized {
@@ -35,16 +43,19 @@ impl Centralized {
         let rngs = (0..n)
             .map(|i| rng::stream(model.cfg.seed, Stream::Exploration(i)))
             .collect();
-        let w = DVector::zeros(model.k);
         Self {
-            model,
             thetas: vec![[0.0; POLICY_FEATURES]; n],
-            w,
+            w: DVector::zeros(model.k),
+            wt: DVector::zeros(model.k),
             mu: 0.0,
             t: 0,
             rngs,
             s_now: None,
+            psi_acted: (None, vec![[0.0; POLICY_FEATURES]; n]),
             prev: None,
+            prev_a: Vec::with_capacity(n),
+            prev_psi: vec![[0.0; POLICY_FEATURES]; n],
+            model,
         }
     }
 
@@ -56,19 +67,33 @@ impl Centralized {
 
     /// Samples the joint action at the current state.
     pub fn act(&mut self) -> Result<Vec<Action>, AgentError> {
+        let mut out = Vec::with_capacity(self.model.cfg.n);
+        self.act_into(&mut out)?;
+        Ok(out)
+    }
+
+    /// [`Self::act`] into `out` (cleared first).
+    pub fn act_into(&mut self, out: &mut Vec<Action>) -> Result<(), AgentError> {
         let s = self
             .s_now
             .ok_or(AgentError::OutOfSequence("act before any state is known"))?;
         let (env, sigma) = (&self.model.env, self.model.cfg.sigma);
-        Ok((0..self.model.cfg.n)
-            .map(|i| {
-                let eta = policy::mean(&self.thetas[i], &policy::psi(env, i, s));
-                Action {
-                    a: policy::sample(eta, sigma, &mut self.rngs[i]),
-                    eta,
-                }
-            })
-            .collect())
+        let (key, psis) = &mut self.psi_acted;
+        features::rbf_into(
+            s,
+            env.policy_centres.as_flattened(),
+            psis.as_flattened_mut(),
+        );
+        *key = Some(s.to_bits());
+        out.clear();
+        out.extend((0..self.model.cfg.n).map(|i| {
+            let eta = policy::mean(&self.thetas[i], &psis[i]);
+            Action {
+                a: policy::sample(eta, sigma, &mut self.rngs[i]),
+                eta,
+            }
+        }));
+        Ok(())
     }
 
     /// Observation with every agent's reward (the controller sees them all).
@@ -79,10 +104,23 @@ impl Centralized {
         point: Arc<CriticPoint>,
     ) -> Result<(), AgentError> {
         let rbar = rewards.iter().sum::<f64>() / rewards.len() as f64;
-        if let Some((now, a, r)) = self.prev.take() {
+        if let Some((now, r)) = self.prev.take() {
             let t = self.t;
-            let td = td_step(&self.model, t, &self.w, self.mu, r, &now, &point);
-            if diverged(&td) {
+            let TdStep {
+                delta,
+                mu,
+                diverged,
+            } = td_step(
+                &self.model,
+                t,
+                &self.w,
+                self.mu,
+                r,
+                &now,
+                &point,
+                &mut self.wt,
+            );
+            if diverged {
                 return Err(AgentError::Diverged(t));
             }
             for i in 0..self.model.cfg.n {
@@ -92,18 +130,27 @@ impl Centralized {
                     i,
                     &mut self.thetas[i],
                     &now,
-                    a[i],
-                    Critique {
-                        w: &self.w,
-                        delta: td.delta,
-                    },
+                    (self.prev_a[i], &self.prev_psi[i]),
+                    Critique { w: &self.w, delta },
                 );
             }
-            self.mu = td.mu;
-            self.w = td.wt;
+            self.mu = mu;
+            std::mem::swap(&mut self.w, &mut self.wt);
             self.t += 1;
         }
-        self.prev = Some((point, obs.actions.clone(), rbar));
+        self.prev_a.clear();
+        self.prev_a.extend_from_slice(&obs.actions);
+        match self.psi_acted {
+            (Some(bits), ref psis) if bits == obs.s.to_bits() => {
+                self.prev_psi.copy_from_slice(psis)
+            }
+            _ => features::rbf_into(
+                obs.s,
+                self.model.env.policy_centres.as_flattened(),
+                self.prev_psi.as_flattened_mut(),
+            ),
+        }
+        self.prev = Some((point, rbar));
         self.s_now = Some(obs.s_next);
         Ok(())
     }

@@ -8,6 +8,7 @@
 use nalgebra::DVector;
 
 use crate::config::WeightRule;
+use crate::linalg;
 
 /// What agent i knows about one neighbour it heard from this round.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -28,17 +29,33 @@ pub fn weights(
     my_degree: usize,
     heard: &[Heard],
 ) -> Vec<(usize, f64)> {
+    let mut row = Vec::with_capacity(heard.len() + 1);
+    weights_into(rule, me, my_degree, heard, &mut row);
+    row
+}
+
+/// [`weights`] written into `row` (cleared first; no allocation once it has held a row
+/// this long).
+pub fn weights_into(
+    rule: WeightRule,
+    me: usize,
+    my_degree: usize,
+    heard: &[Heard],
+    row: &mut Vec<(usize, f64)>,
+) {
     assert!(
         heard.windows(2).all(|w| w[0].id < w[1].id),
         "neighbours sorted and distinct"
     );
     assert!(heard.iter().all(|h| h.id != me), "self is not a neighbour");
-    let mut row = Vec::with_capacity(heard.len() + 1);
+    row.clear();
+    // Self goes where its id sorts among the neighbours.
+    let at = heard.partition_point(|h| h.id < me);
     match rule {
         WeightRule::Uniform => {
             let c = 1.0 / (1 + heard.len()) as f64;
             row.extend(heard.iter().map(|h| (h.id, c)));
-            row.push((me, c));
+            row.insert(at, (me, c));
         }
         WeightRule::Metropolis => {
             let mut off = 0.0;
@@ -47,17 +64,15 @@ pub fn weights(
                 off += c;
                 row.push((h.id, c));
             }
-            row.push((me, 1.0 - off));
+            row.insert(at, (me, 1.0 - off));
         }
     }
-    row.sort_unstable_by_key(|(j, _)| *j);
     let sum: f64 = row.iter().map(|(_, c)| c).sum();
     assert!((sum - 1.0).abs() < 1e-12, "row sums to {sum}");
     assert!(
         row.iter().all(|(_, c)| *c > 0.0 && c.is_finite()),
         "weights positive on the graph"
     );
-    row
 }
 
 /// `sum_j c(i,j) * wt_j` over `row`, ascending in `j`; `vector(j)` yields `wt_j`.
@@ -118,15 +133,30 @@ pub fn median(own: &DVector<f64>, others: &[&DVector<f64>]) -> DVector<f64> {
 
 /// Disagreement `sqrt(1/N * sum_i ||w_i - mean w||^2)` (what the chaos report and the dashboard call disagreement) and `max_i ||w_i - mean w||`.
 pub fn disagreement(ws: &[&DVector<f64>]) -> (f64, f64) {
-    let n = ws.len() as f64;
-    let mut mean = ws[0].clone() * 0.0;
-    for w in ws {
-        mean += *w;
+    let mut mean = DVector::zeros(ws[0].len());
+    disagreement_with(ws.len(), |i| ws[i].as_slice(), mean.as_mut_slice())
+}
+
+/// [`disagreement`] of the `n` vectors `w(i)`, with `mean` (their length) as the buffer
+/// of their mean: allocates nothing.
+pub fn disagreement_with<'a>(
+    n: usize,
+    w: impl Fn(usize) -> &'a [f64],
+    mean: &mut [f64],
+) -> (f64, f64) {
+    mean.fill(0.0);
+    for i in 0..n {
+        linalg::add(mean, w(i));
     }
-    mean /= n;
-    let dists: Vec<f64> = ws.iter().map(|w| (*w - &mean).norm()).collect();
-    let rms = (dists.iter().map(|d| d * d).sum::<f64>() / n).sqrt();
-    (rms, dists.iter().cloned().fold(0.0, f64::max))
+    let inv = 1.0 / n as f64;
+    mean.iter_mut().for_each(|m| *m *= inv);
+    let (mut sq, mut max) = (0.0, 0.0f64);
+    for i in 0..n {
+        let d2 = linalg::dist2(w(i), mean);
+        sq += d2;
+        max = max.max(d2.sqrt());
+    }
+    ((sq * inv).sqrt(), max)
 }
 
 #[cfg(test)]

@@ -9,8 +9,9 @@ use nalgebra::DVector;
 
 use crate::config::CriticPreset;
 use crate::env::{Environment, PAPER_K, POLICY_FEATURES};
-use crate::features::rbf;
-use crate::policy::{Theta, psi};
+use crate::features::{self, rbf_into};
+use crate::linalg;
+use crate::policy::Theta;
 
 /// Number of state-value RBFs of the `compat` preset.
 pub const COMPAT_STATE_FEATURES: usize = 9;
@@ -49,6 +50,8 @@ enum GradCache {
         a: Vec<f64>,
         /// `F(s)`, N×(K-2) row-major.
         f: Vec<f64>,
+        /// The upper triangle of `E(s)`, row by row (a buffer of the computation).
+        tri: Vec<f64>,
     },
     Compat {
         /// `psi_j(s)` for every agent j.
@@ -66,73 +69,115 @@ pub fn point(
     a: &[f64],
     means: &[f64],
 ) -> CriticPoint {
-    let n = env.n;
-    assert!(
-        a.len() == n && means.len() == n,
-        "one action and one mean per agent"
-    );
-    match preset {
-        CriticPreset::Paper => {
-            let e_row = |j: usize, l: usize| rbf(s, env.e_centres[j * n + l]);
-            let mut ea = vec![0.0; n];
-            let mut e_diag = vec![0.0; n];
-            for j in 0..n {
-                let mut acc = 0.0;
-                for l in 0..n {
-                    let e = e_row(j, l);
-                    if l == j {
-                        e_diag[j] = e;
-                    }
-                    acc += e * a[l];
-                }
-                ea[j] = acc;
-            }
-            let quad: f64 = a.iter().zip(&ea).map(|(x, y)| x * y).sum();
-            let m = PAPER_K - 2;
-            let f: Vec<f64> = env.f_centres.iter().map(|&c| rbf(s, c)).collect();
-            let mut phi = DVector::zeros(PAPER_K);
-            phi[0] = quad;
-            for l in 0..m {
-                phi[1 + l] = (0..n).map(|j| f[j * m + l] * a[j]).sum();
-            }
-            phi[PAPER_K - 1] = 1.0;
-            CriticPoint {
-                s,
-                phi,
-                cache: GradCache::Paper {
-                    ea,
-                    e_diag,
-                    a: a.to_vec(),
-                    f,
-                },
-            }
-        }
-        CriticPreset::Compat => {
-            let k = dim(preset, n);
-            let mut phi = DVector::zeros(k);
-            let psis: Vec<Theta> = (0..n).map(|j| psi(env, j, s)).collect();
-            for j in 0..n {
-                let scale = (a[j] - means[j]) / sigma;
-                for (m, p) in psis[j].iter().enumerate() {
-                    phi[j * POLICY_FEATURES + m] = scale * p;
-                }
-            }
-            for (m, c) in compat_state_centres().iter().enumerate() {
-                phi[n * POLICY_FEATURES + m] = rbf(s, *c);
-            }
-            CriticPoint {
-                s,
-                phi,
-                cache: GradCache::Compat { psi: psis },
-            }
-        }
-    }
+    let mut p = CriticPoint::empty(preset, env.n);
+    p.recompute(env, preset, sigma, s, a, means);
+    p
 }
 
 impl CriticPoint {
+    /// A point of the right shape for `preset` and `n` agents, to [`Self::recompute`].
+    pub fn empty(preset: CriticPreset, n: usize) -> Self {
+        let cache = match preset {
+            CriticPreset::Paper => GradCache::Paper {
+                ea: vec![0.0; n],
+                e_diag: vec![0.0; n],
+                a: vec![0.0; n],
+                f: vec![0.0; n * (PAPER_K - 2)],
+                tri: Vec::with_capacity(n * (n + 1) / 2),
+            },
+            CriticPreset::Compat => GradCache::Compat {
+                psi: vec![[0.0; POLICY_FEATURES]; n],
+            },
+        };
+        Self {
+            s: 0.0,
+            phi: DVector::zeros(dim(preset, n)),
+            cache,
+        }
+    }
+
+    /// [`point`] in place: the same values, and no allocation when this point already
+    /// has the shape of `preset` at `env.n` agents.
+    pub fn recompute(
+        &mut self,
+        env: &Environment,
+        preset: CriticPreset,
+        sigma: f64,
+        s: f64,
+        a: &[f64],
+        means: &[f64],
+    ) {
+        let n = env.n;
+        assert!(
+            a.len() == n && means.len() == n,
+            "one action and one mean per agent"
+        );
+        let fits = self.phi.len() == dim(preset, n)
+            && match (&self.cache, preset) {
+                (GradCache::Paper { ea, .. }, CriticPreset::Paper) => ea.len() == n,
+                (GradCache::Compat { psi }, CriticPreset::Compat) => psi.len() == n,
+                _ => false,
+            };
+        if !fits {
+            *self = Self::empty(preset, n);
+        }
+        self.s = s;
+        let phi = self.phi.as_mut_slice();
+        match &mut self.cache {
+            GradCache::Paper {
+                ea,
+                e_diag,
+                a: at,
+                f,
+                tri,
+            } => {
+                // E(s) is symmetric: its upper triangle, row by row, packed into one
+                // buffer so that the exponentials run four lanes at a time; then
+                // E(s) a from the triangle (row j's sum, and column j's share of the rows
+                // below, in one pass per row).
+                tri.clear();
+                for j in 0..n {
+                    let row = &env.e_centres[j * n + j..(j + 1) * n];
+                    tri.extend(row.iter().map(|&c| features::rbf_arg(s, c)));
+                }
+                features::exp_in_place(tri);
+                ea.fill(0.0);
+                let mut at_row = 0;
+                for j in 0..n {
+                    let row = &tri[at_row..at_row + n - j];
+                    at_row += n - j;
+                    e_diag[j] = row[0];
+                    let aj = a[j];
+                    // The row's off-diagonal part adds e_jl a_j to ea[l] (l > j).
+                    linalg::axpy(&mut ea[j + 1..], aj, &row[1..]);
+                    ea[j] += row[0] * aj + linalg::dot(&row[1..], &a[j + 1..]);
+                }
+                phi[0] = linalg::dot(a, ea);
+                let m = PAPER_K - 2;
+                rbf_into(s, &env.f_centres, f);
+                for l in 0..m {
+                    phi[1 + l] = (0..n).map(|j| f[j * m + l] * a[j]).sum();
+                }
+                phi[PAPER_K - 1] = 1.0;
+                at.copy_from_slice(a);
+            }
+            GradCache::Compat { psi } => {
+                rbf_into(s, env.policy_centres.as_flattened(), psi.as_flattened_mut());
+                for j in 0..n {
+                    let scale = (a[j] - means[j]) / sigma;
+                    let block = &mut phi[j * POLICY_FEATURES..(j + 1) * POLICY_FEATURES];
+                    for (x, p) in block.iter_mut().zip(&psi[j]) {
+                        *x = scale * p;
+                    }
+                }
+                rbf_into(s, &compat_state_centres(), &mut phi[n * POLICY_FEATURES..]);
+            }
+        }
+    }
+
     /// `Q(s, a; w)`.
     pub fn q(&self, w: &DVector<f64>) -> f64 {
-        self.phi.dot(w)
+        linalg::dot(self.phi.as_slice(), w.as_slice())
     }
 
     /// Corollary 1: `dQ/da_i (s, a_i = eta_i, a_{-i} = a^{-i}; w)`.
@@ -141,7 +186,9 @@ impl CriticPoint {
     /// `compat`: `psi_i(s)·w[block i] / sigma` (Q is linear in `a_i`).
     pub fn dq_da(&self, i: usize, eta_i: f64, w: &DVector<f64>, sigma: f64) -> f64 {
         match &self.cache {
-            GradCache::Paper { ea, e_diag, a, f } => {
+            GradCache::Paper {
+                ea, e_diag, a, f, ..
+            } => {
                 let m = PAPER_K - 2;
                 let e_tilde_i = ea[i] + e_diag[i] * (eta_i - a[i]);
                 let lin: f64 = (0..m).map(|l| f[i * m + l] * w[1 + l]).sum();

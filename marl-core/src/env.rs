@@ -131,18 +131,27 @@ impl Plant {
     /// Applies joint action `a` (one entry per agent). Draws, in order: one `U[-0.5,0.5)`
     /// reward noise per agent `0..N`, then `xi ~ N(0,1)`.
     pub fn step(&mut self, env: &Environment, a: &[f64]) -> PlantStep {
+        let mut rewards = Vec::with_capacity(env.n);
+        let (s, s_next) = self.step_into(env, a, &mut rewards);
+        PlantStep { s, rewards, s_next }
+    }
+
+    /// [`Self::step`] writing the rewards into `rewards` (cleared first; no allocation
+    /// once it has held N): returns `(s, s_next)`.
+    pub fn step_into(
+        &mut self,
+        env: &Environment,
+        a: &[f64],
+        rewards: &mut Vec<f64>,
+    ) -> (f64, f64) {
         assert_eq!(a.len(), env.n, "joint action has one entry per agent");
         let s = self.s;
-        let rewards = (0..env.n)
-            .map(|i| env.reward(i, s, a[i]) + (self.rng.random::<f64>() - 0.5))
-            .collect();
+        rewards.clear();
+        rewards
+            .extend((0..env.n).map(|i| env.reward(i, s, a[i]) + (self.rng.random::<f64>() - 0.5)));
         let xi: f64 = StandardNormal.sample(&mut self.rng);
         self.s = env.drift(s, a) + env.noise_scale() * xi;
-        PlantStep {
-            s,
-            rewards,
-            s_next: self.s,
-        }
+        (s, self.s)
     }
 }
 

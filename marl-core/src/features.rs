@@ -1,13 +1,51 @@
 //! Gaussian radial basis functions, the only feature primitive of the paper.
+//!
+//! Every RBF value of a run goes through one exponential, [`exp`]: `wide`'s polynomial
+//! `exp` (Cody–Waite reduction by ln 2, a degree-13 Taylor polynomial), evaluated four
+//! lanes at a time by [`rbf_into`] and one lane at a time by [`rbf`]. Both evaluate the
+//! same operations, so a value has the same bits whichever path computed it (tested), and
+//! with no fused multiply-add in the default target it has the same bits on every x86-64
+//! machine. Its error against the correctly rounded `f64::exp` on the arguments an RBF can
+//! take (`[-745, 0]`) is at most 2 ulp (measured over 10^6 arguments by the test below;
+//! results below `exp(-708.39)`, subnormal or zero in `f64::exp`, are 0).
+
+use wide::{f64x2, f64x4};
 
 /// Variance of every RBF of the paper (policy and critic features): 0.1.
 pub const RBF_VARIANCE: f64 = 0.1;
 
+/// The scale of the RBF exponent: `-(s - c)^2 * RBF_GAIN`.
+const RBF_GAIN: f64 = 1.0 / (2.0 * RBF_VARIANCE);
+
+/// `e^x`, the one-lane form of the exponential every RBF uses (see the module docs).
+#[inline]
+pub fn exp(x: f64) -> f64 {
+    f64x2::splat(x).exp().to_array()[0]
+}
+
+/// `exp` of every entry of `xs`, in place, four lanes at a time (same bits as [`exp`]).
+pub fn exp_in_place(xs: &mut [f64]) {
+    let mut x4 = xs.chunks_exact_mut(4);
+    for x in &mut x4 {
+        let e = f64x4::from([x[0], x[1], x[2], x[3]]).exp().to_array();
+        x.copy_from_slice(&e);
+    }
+    for x in x4.into_remainder() {
+        *x = exp(*x);
+    }
+}
+
+/// The exponent of [`rbf`]: `-(s - c)^2 / (2 * 0.1)`.
+#[inline]
+pub fn rbf_arg(s: f64, c: f64) -> f64 {
+    let d = s - c;
+    -(d * d) * RBF_GAIN
+}
+
 /// `exp(-(s - c)^2 / (2 * 0.1))`.
 #[inline]
 pub fn rbf(s: f64, c: f64) -> f64 {
-    let d = s - c;
-    (-(d * d) / (2.0 * RBF_VARIANCE)).exp()
+    exp(rbf_arg(s, c))
 }
 
 /// Derivative of [`rbf`] in `s`.
@@ -16,14 +54,34 @@ pub fn rbf_ds(s: f64, c: f64) -> f64 {
     -(s - c) / RBF_VARIANCE * rbf(s, c)
 }
 
+/// `out[k] = rbf(s, centres[k])` for every k, four lanes at a time (same bits as [`rbf`]).
+pub fn rbf_into(s: f64, centres: &[f64], out: &mut [f64]) {
+    assert_eq!(centres.len(), out.len(), "one output per centre");
+    let sv = f64x4::splat(s);
+    let gain = f64x4::splat(RBF_GAIN);
+    let mut c4 = centres.chunks_exact(4);
+    let mut o4 = out.chunks_exact_mut(4);
+    for (c, o) in (&mut c4).zip(&mut o4) {
+        let d = sv - f64x4::from([c[0], c[1], c[2], c[3]]);
+        let e = (-(d * d) * gain).exp().to_array();
+        o.copy_from_slice(&e);
+    }
+    for (c, o) in c4.remainder().iter().zip(o4.into_remainder()) {
+        *o = rbf(s, *c);
+    }
+}
+
 /// `[rbf(s, c) for c in centres]`.
 pub fn rbf_vector<const M: usize>(s: f64, centres: &[f64; M]) -> [f64; M] {
-    std::array::from_fn(|k| rbf(s, centres[k]))
+    let mut out = [0.0; M];
+    rbf_into(s, centres, &mut out);
+    out
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::{Rng, SeedableRng};
 
     #[test]
     fn rbf_peaks_at_its_centre_and_its_derivative_matches_a_finite_difference() {
@@ -32,5 +90,61 @@ mod tests {
         let h = 1e-6;
         let fd = (rbf(0.7 + h, 0.2) - rbf(0.7 - h, 0.2)) / (2.0 * h);
         assert!((fd - rbf_ds(0.7, 0.2)).abs() < 1e-8);
+    }
+
+    /// Distance in units in the last place between two positive finite doubles.
+    fn ulps(a: f64, b: f64) -> u64 {
+        a.to_bits().abs_diff(b.to_bits())
+    }
+
+    #[test]
+    fn the_exponential_is_within_2_ulp_of_std_on_every_rbf_argument() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut worst = (0, 0.0);
+        for k in 0..1_000_000 {
+            // Half the arguments where RBFs live in practice (|s - c| < 3), half anywhere.
+            let x: f64 = if k % 2 == 0 {
+                rng.random_range(-45.0..=0.0)
+            } else {
+                rng.random_range(-708.0..=0.0)
+            };
+            let u = ulps(exp(x), x.exp());
+            if u > worst.0 {
+                worst = (u, x);
+            }
+        }
+        assert!(worst.0 <= 2, "{} ulp at x = {}", worst.0, worst.1);
+        assert_eq!(exp(0.0), 1.0);
+        assert_eq!(exp(-800.0), 0.0);
+        assert_eq!(exp(f64::NEG_INFINITY), 0.0);
+        // Sums of the features of a 20-agent step are unchanged to 1e-15 relative.
+        let centres: Vec<f64> = (0..100).map(|_| rng.random()).collect();
+        let ours: f64 = centres.iter().map(|&c| rbf(0.4, c)).sum();
+        let std: f64 = centres
+            .iter()
+            .map(|&c| (-(0.4 - c) * (0.4 - c) * 5.0).exp())
+            .sum();
+        assert!((ours - std).abs() <= 1e-15 * std, "{ours} vs {std}");
+    }
+
+    #[test]
+    fn four_lanes_and_one_lane_give_the_same_bits() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        for len in [0, 1, 3, 4, 5, 9, 17, 100] {
+            let centres: Vec<f64> = (0..len).map(|_| rng.random_range(-2.0..3.0)).collect();
+            let s = rng.random_range(-4.0..4.0);
+            let mut out = vec![0.0; len];
+            rbf_into(s, &centres, &mut out);
+            for (o, c) in out.iter().zip(&centres) {
+                assert_eq!(o.to_bits(), rbf(s, *c).to_bits(), "len {len} s {s} c {c}");
+            }
+            let mut args: Vec<f64> = centres.iter().map(|&c| rbf_arg(s, c)).collect();
+            exp_in_place(&mut args);
+            assert!(
+                args.iter()
+                    .zip(&out)
+                    .all(|(a, o)| a.to_bits() == o.to_bits())
+            );
+        }
     }
 }

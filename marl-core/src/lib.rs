@@ -20,6 +20,7 @@ pub mod env;
 pub mod eval;
 pub mod experiment;
 pub mod features;
+pub mod linalg;
 pub mod model;
 pub mod policy;
 pub mod rng;

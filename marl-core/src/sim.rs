@@ -10,12 +10,14 @@ use std::sync::Arc;
 use nalgebra::DVector;
 use rand::Rng;
 
-use crate::agent::{Action, Agent, AgentError, Gossip, MixReport, Observation, Received};
+use crate::agent::{Action, Agent, AgentError, MixReport, Observation, Received};
 use crate::centralized::Centralized;
 use crate::consensus;
+use crate::critic::CriticPoint;
 use crate::env::Plant;
 use crate::model::Model;
 use crate::rng::{self, Stream, StreamRng};
+use crate::topology::Graph;
 
 /// The simulated network between agents: which gossip messages arrive.
 #[derive(Clone, Debug)]
@@ -117,6 +119,70 @@ pub struct RoundStats {
     pub lost: usize,
 }
 
+/// Buffers of a simulated round, reused every round (a round allocates nothing).
+#[derive(Clone, Debug)]
+struct RoundBuffers {
+    /// The observation, rewritten in place.
+    obs: Observation,
+    rewards: Vec<f64>,
+    /// Two critic points: round k's is written into the one round k-2 used, which no
+    /// agent holds any more (each holds only its previous round's).
+    points: [Arc<CriticPoint>; 2],
+    graph: Graph,
+    /// Senders whose gossip reaches the agent being mixed.
+    delivered: Vec<usize>,
+    /// The mean critic, for the disagreement.
+    mean: Vec<f64>,
+}
+
+impl RoundBuffers {
+    fn new(model: &Model) -> Self {
+        let n = model.cfg.n;
+        let point = || Arc::new(CriticPoint::empty(model.cfg.critic, n));
+        Self {
+            obs: Observation {
+                round: 0,
+                s: 0.0,
+                actions: Vec::with_capacity(n),
+                means: Vec::with_capacity(n),
+                s_next: 0.0,
+            },
+            rewards: Vec::with_capacity(n),
+            points: [point(), point()],
+            graph: Graph::default(),
+            delivered: Vec::with_capacity(n),
+            mean: vec![0.0; model.k],
+        }
+    }
+
+    /// Round `round`'s observation of `actions` from `plant`, and its critic point.
+    fn observe(
+        &mut self,
+        model: &Model,
+        plant: &mut Plant,
+        actions: &[Action],
+        round: u64,
+    ) -> Arc<CriticPoint> {
+        let obs = &mut self.obs;
+        obs.round = round;
+        obs.actions.clear();
+        obs.actions.extend(actions.iter().map(|x| x.a));
+        obs.means.clear();
+        obs.means.extend(actions.iter().map(|x| x.eta));
+        (obs.s, obs.s_next) = plant.step_into(&model.env, &obs.actions, &mut self.rewards);
+        let slot = &mut self.points[(round % 2) as usize];
+        Arc::make_mut(slot).recompute(
+            &model.env,
+            model.cfg.critic,
+            model.cfg.sigma,
+            obs.s,
+            &obs.actions,
+            &obs.means,
+        );
+        slot.clone()
+    }
+}
+
 /// N networked agents, the plant and a simulated network.
 #[derive(Clone, Debug)]
 pub struct NetworkedSim {
@@ -126,7 +192,9 @@ pub struct NetworkedSim {
     network: SimNetwork,
     actions: Vec<Action>,
     round: u64,
-    last_mix: Vec<Option<MixReport>>,
+    /// Which agents mixed in the last round.
+    mixed: Vec<bool>,
+    buffers: RoundBuffers,
 }
 
 impl NetworkedSim {
@@ -146,77 +214,83 @@ impl NetworkedSim {
             .collect();
         let network = SimNetwork::new(model.cfg.seed);
         Self {
+            buffers: RoundBuffers::new(&model),
+            mixed: vec![false; model.cfg.n],
             model,
             plant,
             agents,
             network,
             actions,
             round: 0,
-            last_mix: Vec::new(),
         }
     }
 
     /// One round: plant step, observe (TD + actor), gossip over the network, mix, act.
     pub fn step(&mut self) -> Result<RoundStats, AgentError> {
-        let a: Vec<f64> = self.actions.iter().map(|x| x.a).collect();
-        let means: Vec<f64> = self.actions.iter().map(|x| x.eta).collect();
-        let out = self.plant.step(&self.model.env, &a);
-        let obs = Observation {
-            round: self.round,
-            s: out.s,
-            actions: a,
-            means,
-            s_next: out.s_next,
-        };
-        let point = Arc::new(self.model.point(obs.s, &obs.actions, &obs.means));
-        let graph = self.model.topology.graph(self.round);
-        let gossip: Vec<Option<Gossip>> = self
-            .agents
-            .iter_mut()
-            .zip(&out.rewards)
-            .map(|(agent, r)| agent.observe(&obs, *r, point.clone(), &graph))
-            .collect::<Result<_, _>>()?;
+        let model = &*self.model;
+        let point = self
+            .buffers
+            .observe(model, &mut self.plant, &self.actions, self.round);
+        let RoundBuffers {
+            obs,
+            rewards,
+            graph,
+            delivered: senders,
+            mean,
+            ..
+        } = &mut self.buffers;
+        model.topology.graph_into(self.round, graph);
+        for (agent, r) in self.agents.iter_mut().zip(rewards.iter()) {
+            agent.observe(obs, *r, point.clone(), graph)?;
+        }
+        drop(point);
         // Forged copies only for misbehaving senders (none in a normal run: no allocation).
         let forged: std::collections::BTreeMap<usize, DVector<f64>> = self
             .network
             .forged
             .iter()
-            .filter_map(|(&j, &f)| Some((j, &gossip[j].as_ref()?.wt * f)))
+            .filter_map(|(&j, &f)| Some((j, self.agents[j].gossip()?.wt * f)))
             .collect();
         let (mut delivered, mut lost) = (0, 0);
-        self.last_mix.clear();
         for i in 0..self.agents.len() {
-            let mut received = Vec::new();
+            senders.clear();
             for &j in graph.neighbours(i) {
-                if let Some(g) = &gossip[j] {
+                if self.agents[j].gossip().is_some() {
                     if self.network.delivers(j, i) {
                         delivered += 1;
-                        received.push(Received {
-                            id: j,
-                            round: g.round,
-                            degree: g.degree,
-                            wt: forged.get(&j).unwrap_or(&g.wt),
-                        });
+                        senders.push(j);
                     } else {
                         lost += 1;
                     }
                 }
             }
-            let report = self.agents[i].mix(&received);
-            self.last_mix.push(report);
+            let (before, rest) = self.agents.split_at_mut(i);
+            let (me, after) = rest.split_first_mut().expect("agent i exists");
+            let (before, after, senders, forged) = (&*before, &*after, &*senders, &forged);
+            let get = |k: usize| {
+                let j = senders[k];
+                let from = if j < i { &before[j] } else { &after[j - i - 1] };
+                let g = from.gossip().expect("only senders with gossip are listed");
+                Received {
+                    id: j,
+                    round: g.round,
+                    degree: g.degree,
+                    wt: forged.get(&j).unwrap_or(g.wt),
+                }
+            };
+            self.mixed[i] = me.mix_with(senders.len(), get).is_some();
         }
-        self.actions = self
-            .agents
-            .iter_mut()
-            .map(|x| x.act())
-            .collect::<Result<_, _>>()?;
-        let ws: Vec<_> = self.agents.iter().map(|x| x.w()).collect();
-        let (disagreement, disagreement_max) = consensus::disagreement(&ws);
+        for (slot, agent) in self.actions.iter_mut().zip(self.agents.iter_mut()) {
+            *slot = agent.act()?;
+        }
+        let agents = &self.agents;
+        let (disagreement, disagreement_max) =
+            consensus::disagreement_with(agents.len(), |i| agents[i].w().as_slice(), mean);
         let n = self.agents.len() as f64;
         let stats = RoundStats {
             round: self.round,
             s: obs.s,
-            mean_reward: out.rewards.iter().sum::<f64>() / n,
+            mean_reward: rewards.iter().sum::<f64>() / n,
             disagreement,
             disagreement_max,
             delivered,
@@ -239,8 +313,11 @@ impl NetworkedSim {
         self.round
     }
     /// Consensus reports of the last round, one per agent (`None` where nothing was mixed).
-    pub fn last_mix(&self) -> &[Option<MixReport>] {
-        &self.last_mix
+    pub fn last_mix(&self) -> impl Iterator<Item = Option<&MixReport>> {
+        self.agents
+            .iter()
+            .zip(&self.mixed)
+            .map(|(a, &mixed)| mixed.then(|| a.last_mix()))
     }
     /// The model.
     pub fn model(&self) -> &Arc<Model> {
@@ -256,6 +333,7 @@ pub struct CentralizedSim {
     ctl: Centralized,
     actions: Vec<Action>,
     round: u64,
+    buffers: RoundBuffers,
 }
 
 impl CentralizedSim {
@@ -266,6 +344,7 @@ impl CentralizedSim {
         ctl.start(plant.state());
         let actions = ctl.act().expect("state known after start");
         Self {
+            buffers: RoundBuffers::new(&model),
             model,
             plant,
             ctl,
@@ -276,23 +355,16 @@ impl CentralizedSim {
 
     /// One round; `disagreement` is 0 (one critic).
     pub fn step(&mut self) -> Result<RoundStats, AgentError> {
-        let a: Vec<f64> = self.actions.iter().map(|x| x.a).collect();
-        let means: Vec<f64> = self.actions.iter().map(|x| x.eta).collect();
-        let out = self.plant.step(&self.model.env, &a);
-        let obs = Observation {
-            round: self.round,
-            s: out.s,
-            actions: a,
-            means,
-            s_next: out.s_next,
-        };
-        let point = Arc::new(self.model.point(obs.s, &obs.actions, &obs.means));
-        self.ctl.observe(&obs, &out.rewards, point)?;
-        self.actions = self.ctl.act()?;
+        let point = self
+            .buffers
+            .observe(&self.model, &mut self.plant, &self.actions, self.round);
+        let (obs, rewards) = (&self.buffers.obs, &self.buffers.rewards);
+        self.ctl.observe(obs, rewards, point)?;
+        self.ctl.act_into(&mut self.actions)?;
         let stats = RoundStats {
             round: self.round,
             s: obs.s,
-            mean_reward: out.rewards.iter().sum::<f64>() / out.rewards.len() as f64,
+            mean_reward: rewards.iter().sum::<f64>() / rewards.len() as f64,
             disagreement: 0.0,
             disagreement_max: 0.0,
             delivered: 0,

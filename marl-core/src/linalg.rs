@@ -1,0 +1,341 @@
+//! The few vector kernels a round is made of, over contiguous `f64` slices.
+//!
+//! Each loop has a fixed shape the compiler turns into SIMD code: element-wise loops over
+//! zipped slices (no index, no bounds check), and reductions over [`LANES`] independent
+//! partial sums combined in a fixed order at the end. A reduction's result therefore
+//! depends only on the inputs and their length, never on the instruction set the
+//! compiler picked, so every process of a run computes the same bits.
+
+use wide::f64x4;
+
+/// Independent partial sums of a reduction (two four-lane vectors).
+pub const LANES: usize = 8;
+
+/// Four consecutive entries from `x[i..]`.
+#[inline(always)]
+fn load(x: &[f64], i: usize) -> f64x4 {
+    let c: &[f64; 4] = x[i..i + 4].try_into().expect("four entries");
+    f64x4::from(*c)
+}
+
+/// Adds the lanes in a fixed tree order.
+#[inline(always)]
+fn combine(a: f64x4, b: f64x4, tail: f64) -> f64 {
+    let (a, b) = (a.to_array(), b.to_array());
+    (((a[0] + b[0]) + (a[2] + b[2])) + ((a[1] + b[1]) + (a[3] + b[3]))) + tail
+}
+
+/// A reduction `sum_i f(i)` over blocks of [`LANES`] (f gets the block start and returns
+/// the block's two lane sums) and a scalar tail.
+#[inline(always)]
+fn reduce(
+    len: usize,
+    mut block: impl FnMut(usize) -> (f64x4, f64x4),
+    tail: impl Fn(usize) -> f64,
+) -> f64 {
+    let (mut a, mut b) = (f64x4::ZERO, f64x4::ZERO);
+    let full = len - len % LANES;
+    let mut i = 0;
+    while i < full {
+        let (x, y) = block(i);
+        a += x;
+        b += y;
+        i += LANES;
+    }
+    combine(a, b, (full..len).map(tail).sum())
+}
+
+/// `a · b`.
+#[inline]
+pub fn dot(a: &[f64], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len(), "dot of vectors of different lengths");
+    reduce(
+        a.len(),
+        |i| (load(a, i) * load(b, i), load(a, i + 4) * load(b, i + 4)),
+        |i| a[i] * b[i],
+    )
+}
+
+/// `(a · w, b · w)` in one pass over `w`.
+#[inline]
+pub fn dot2(a: &[f64], b: &[f64], w: &[f64]) -> (f64, f64) {
+    assert!(
+        a.len() == w.len() && b.len() == w.len(),
+        "dot of vectors of different lengths"
+    );
+    let (mut pa, mut pb, mut qa, mut qb) = (f64x4::ZERO, f64x4::ZERO, f64x4::ZERO, f64x4::ZERO);
+    let len = w.len();
+    let full = len - len % LANES;
+    let mut i = 0;
+    while i < full {
+        let (w0, w1) = (load(w, i), load(w, i + 4));
+        pa += load(a, i) * w0;
+        pb += load(a, i + 4) * w1;
+        qa += load(b, i) * w0;
+        qb += load(b, i + 4) * w1;
+        i += LANES;
+    }
+    let tp = (full..len).map(|i| a[i] * w[i]).sum();
+    let tq = (full..len).map(|i| b[i] * w[i]).sum();
+    (combine(pa, pb, tp), combine(qa, qb, tq))
+}
+
+/// `||a||²`.
+#[inline]
+pub fn norm2(a: &[f64]) -> f64 {
+    dot(a, a)
+}
+
+/// `||a - b||²`.
+#[inline]
+pub fn dist2(a: &[f64], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len(), "distance of vectors of different lengths");
+    reduce(
+        a.len(),
+        |i| {
+            let (d0, d1) = (load(a, i) - load(b, i), load(a, i + 4) - load(b, i + 4));
+            (d0 * d0, d1 * d1)
+        },
+        |i| (a[i] - b[i]) * (a[i] - b[i]),
+    )
+}
+
+/// `||a - b * inv||²`.
+#[inline]
+pub fn dist2_scaled(a: &[f64], b: &[f64], inv: f64) -> f64 {
+    assert_eq!(a.len(), b.len(), "distance of vectors of different lengths");
+    let m = f64x4::splat(inv);
+    reduce(
+        a.len(),
+        |i| {
+            let d0 = load(a, i) - load(b, i) * m;
+            let d1 = load(a, i + 4) - load(b, i + 4) * m;
+            (d0 * d0, d1 * d1)
+        },
+        |i| (a[i] - b[i] * inv) * (a[i] - b[i] * inv),
+    )
+}
+
+/// How many entries are not within `[-limit, limit]` (NaN counts as outside).
+#[inline]
+pub fn count_beyond(a: &[f64], limit: f64) -> usize {
+    let mut acc = [0u64; LANES];
+    let a8 = a.chunks_exact(LANES);
+    let ra = a8.remainder();
+    for x in a8 {
+        for l in 0..LANES {
+            acc[l] += u64::from(x[l].is_nan() | (x[l].abs() > limit));
+        }
+    }
+    let rest = ra.iter().filter(|x| x.is_nan() || x.abs() > limit).count();
+    acc.iter().sum::<u64>() as usize + rest
+}
+
+/// `out = w + alpha * x`.
+#[inline]
+pub fn add_scaled(out: &mut [f64], w: &[f64], alpha: f64, x: &[f64]) {
+    assert!(
+        out.len() == w.len() && out.len() == x.len(),
+        "lengths differ"
+    );
+    for ((o, w), x) in out.iter_mut().zip(w).zip(x) {
+        *o = w + alpha * x;
+    }
+}
+
+/// `out = c * v`.
+#[inline]
+pub fn scale(out: &mut [f64], c: f64, v: &[f64]) {
+    assert_eq!(out.len(), v.len(), "lengths differ");
+    for (o, v) in out.iter_mut().zip(v) {
+        *o = c * v;
+    }
+}
+
+/// `out += c * v`.
+#[inline]
+pub fn axpy(out: &mut [f64], c: f64, v: &[f64]) {
+    assert_eq!(out.len(), v.len(), "lengths differ");
+    for (o, v) in out.iter_mut().zip(v) {
+        *o += c * v;
+    }
+}
+
+/// `out += c * v` and `sum += v` in one pass over `v` (a consensus step's weighted sum
+/// and its plain sum, for the neighbourhood mean).
+#[inline]
+pub fn axpy_and_add(out: &mut [f64], sum: &mut [f64], c: f64, v: &[f64]) {
+    assert!(
+        out.len() == v.len() && sum.len() == v.len(),
+        "lengths differ"
+    );
+    for ((o, s), v) in out.iter_mut().zip(sum.iter_mut()).zip(v) {
+        *o += c * v;
+        *s += v;
+    }
+}
+
+/// `out = c * v` and `sum += v` in one pass over `v`.
+#[inline]
+pub fn scale_and_add(out: &mut [f64], sum: &mut [f64], c: f64, v: &[f64]) {
+    assert!(
+        out.len() == v.len() && sum.len() == v.len(),
+        "lengths differ"
+    );
+    for ((o, s), v) in out.iter_mut().zip(sum.iter_mut()).zip(v) {
+        *o = c * v;
+        *s += v;
+    }
+}
+
+/// A consensus step in one pass over the coordinates: `out = sum_t c_t v_t` over `terms`
+/// in order (`terms[own]` is the agent's own vector), and, beside it, `||v_own - mean||²`
+/// with `mean = (sum_t v_t) * inv`, both sums taken in the order of `terms`.
+pub fn mix_fused(out: &mut [f64], terms: &[(f64, &[f64])], own: usize, inv: f64) -> f64 {
+    let k = out.len();
+    assert!(
+        !terms.is_empty() && own < terms.len(),
+        "own vector among the terms"
+    );
+    assert!(terms.iter().all(|(_, v)| v.len() == k), "lengths differ");
+    let own_v = terms[own].1;
+    let ((c0, v0), rest) = (terms[0], &terms[1..]);
+    let (c0v, m) = (f64x4::splat(c0), f64x4::splat(inv));
+    let mut acc = f64x4::ZERO;
+    let full = k - k % 4;
+    let mut i = 0;
+    while i < full {
+        let v = load(v0, i);
+        let mut o = c0v * v;
+        let mut s = v;
+        for &(c, v) in rest {
+            let v = load(v, i);
+            o += f64x4::splat(c) * v;
+            s += v;
+        }
+        out[i..i + 4].copy_from_slice(&o.to_array());
+        let d = load(own_v, i) - s * m;
+        acc += d * d;
+        i += 4;
+    }
+    let mut tail = 0.0;
+    for x in full..k {
+        let mut o = c0 * v0[x];
+        let mut s = v0[x];
+        for &(c, v) in rest {
+            o += c * v[x];
+            s += v[x];
+        }
+        out[x] = o;
+        let d = own_v[x] - s * inv;
+        tail += d * d;
+    }
+    let a = acc.to_array();
+    ((a[0] + a[2]) + (a[1] + a[3])) + tail
+}
+
+/// `out = w + alpha * x`, and how many entries of `out` are NaN or beyond `limit` in
+/// absolute value (a TD step and its divergence check in one pass).
+#[inline]
+pub fn add_scaled_checked(out: &mut [f64], w: &[f64], alpha: f64, x: &[f64], limit: f64) -> usize {
+    assert!(
+        out.len() == w.len() && out.len() == x.len(),
+        "lengths differ"
+    );
+    let mut bad = 0u64;
+    for ((o, w), x) in out.iter_mut().zip(w).zip(x) {
+        let v = w + alpha * x;
+        *o = v;
+        bad += u64::from(v.is_nan() | (v.abs() > limit));
+    }
+    bad as usize
+}
+
+/// `sum += v`.
+#[inline]
+pub fn add(sum: &mut [f64], v: &[f64]) {
+    assert_eq!(sum.len(), v.len(), "lengths differ");
+    for (s, v) in sum.iter_mut().zip(v) {
+        *s += v;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    fn random(len: usize, rng: &mut impl Rng) -> Vec<f64> {
+        (0..len).map(|_| rng.random_range(-3.0..3.0)).collect()
+    }
+
+    #[test]
+    fn kernels_agree_with_the_plain_loops_at_every_length() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        for len in [0, 1, 5, 7, 8, 9, 16, 29, 109, 509] {
+            let (a, b, w) = (
+                random(len, &mut rng),
+                random(len, &mut rng),
+                random(len, &mut rng),
+            );
+            let close = |x: f64, y: f64| (x - y).abs() <= 1e-12 * (1.0 + y.abs());
+            let plain: f64 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
+            assert!(close(dot(&a, &b), plain), "len {len}");
+            let (p, q) = dot2(&a, &b, &w);
+            assert!(close(p, dot(&a, &w)) && close(q, dot(&b, &w)));
+            assert_eq!(p.to_bits(), dot(&a, &w).to_bits(), "one pass, same sums");
+            let d: f64 = a.iter().zip(&b).map(|(x, y)| (x - y) * (x - y)).sum();
+            assert!(close(dist2(&a, &b), d));
+            let ds: f64 = a.iter().zip(&b).map(|(x, y)| (x - y * 0.25).powi(2)).sum();
+            assert!(close(dist2_scaled(&a, &b, 0.25), ds));
+            let big = a.iter().filter(|x| x.abs() > 2.0).count();
+            assert_eq!(count_beyond(&a, 2.0), big);
+            assert!(close(norm2(&a), a.iter().map(|x| x * x).sum()));
+            let mut out = vec![0.0; len];
+            add_scaled(&mut out, &w, 0.5, &a);
+            assert!(
+                out.iter()
+                    .zip(&w)
+                    .zip(&a)
+                    .all(|((o, w), a)| *o == w + 0.5 * a)
+            );
+            for terms in [1, 2, 5, 19] {
+                let vs: Vec<Vec<f64>> = (0..terms).map(|_| random(len, &mut rng)).collect();
+                let cs: Vec<f64> = (0..terms).map(|_| rng.random()).collect();
+                for own in [0, terms / 2, terms - 1] {
+                    let t: Vec<(f64, &[f64])> = cs
+                        .iter()
+                        .zip(&vs)
+                        .map(|(c, v)| (*c, v.as_slice()))
+                        .collect();
+                    let mut fused = vec![0.0; len];
+                    let d = mix_fused(&mut fused, &t, own, 1.0 / terms as f64);
+                    let mut multi = vec![0.0; len];
+                    let mut sum = vec![0.0; len];
+                    for (i, (c, v)) in t.iter().enumerate() {
+                        if i == 0 {
+                            scale(&mut multi, *c, v)
+                        } else {
+                            axpy(&mut multi, *c, v)
+                        }
+                        add(&mut sum, v);
+                    }
+                    assert_eq!(fused, multi, "len {len} terms {terms}");
+                    let d2 = dist2_scaled(&vs[own], &sum, 1.0 / terms as f64);
+                    assert!(close(d, d2), "{d} vs {d2}");
+                }
+            }
+            let mut checked = vec![0.0; len];
+            let bad = add_scaled_checked(&mut checked, &w, 0.5, &a, 2.0);
+            assert_eq!(checked, out);
+            assert_eq!(bad, count_beyond(&out, 2.0));
+            let mut sum = b.clone();
+            scale_and_add(&mut out, &mut sum, 2.0, &a);
+            axpy_and_add(&mut out, &mut sum, -1.0, &w);
+            for k in 0..len {
+                assert_eq!(out[k], 2.0 * a[k] + -w[k]);
+                assert_eq!(sum[k], b[k] + a[k] + w[k]);
+            }
+        }
+    }
+}
