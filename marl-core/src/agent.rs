@@ -143,8 +143,7 @@ pub(crate) fn td_step(
     w: &DVector<f64>,
     mu: f64,
     r: f64,
-    now: &CriticPoint,
-    next: &CriticPoint,
+    (now, next): (&CriticPoint, &CriticPoint),
     wt: &mut DVector<f64>,
 ) -> TdStep {
     let beta = model.stepsizes(t).0;
@@ -445,8 +444,7 @@ impl Agent {
                 &self.w,
                 self.mu,
                 prev.reward,
-                &prev.point,
-                &point,
+                (&prev.point, &point),
                 &mut self.wt,
             );
             if diverged {

@@ -116,8 +116,7 @@ impl Centralized {
                 &self.w,
                 self.mu,
                 r,
-                &now,
-                &point,
+                (&now, &point),
                 &mut self.wt,
             );
             if diverged {
