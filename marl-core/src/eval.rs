@@ -12,7 +12,7 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use crate::env::{Environment, POLICY_FEATURES};
-use crate::features::{rbf, rbf_ds};
+use crate::features::{RBF_VARIANCE, rbf_into};
 use crate::policy::{self, Theta};
 use crate::rng::{self, Stream, StreamRng};
 
@@ -42,13 +42,17 @@ pub fn evaluate(env: &Environment, sigma: f64, seed: u64, thetas: &[Theta], spec
     assert_eq!(thetas.len(), env.n);
     let mut total = 0.0;
     let mut a = vec![0.0; env.n];
+    // Every agent's features at the current state, computed in one batch per step.
+    let centres = env.policy_centres.as_flattened();
+    let mut psis = vec![[0.0; POLICY_FEATURES]; env.n];
     for k in 0..spec.rollouts {
         let mut rng = rng::stream(seed, Stream::Evaluation(k));
         let mut s: f64 = StandardNormal.sample(&mut rng);
         let mut sum = 0.0;
         for step in 0..spec.burn_in + spec.steps {
+            rbf_into(s, centres, psis.as_flattened_mut());
             for i in 0..env.n {
-                let eta = policy::mean(&thetas[i], &policy::psi(env, i, s));
+                let eta = policy::mean(&thetas[i], &psis[i]);
                 a[i] = policy::sample(eta, sigma, &mut rng);
             }
             if step >= spec.burn_in {
@@ -113,34 +117,38 @@ fn pathwise_gradient(
     let mut grad = vec![0.0; dim];
     let mut value = 0.0;
     let per_step = n + 1;
+    let centres = env.policy_centres.as_flattened();
+    // Buffers of one step: every agent's features (one batch), their slopes in s, and
+    // the per-agent parts of the reward and drift derivatives.
+    let mut psis = vec![0.0; dim];
+    let mut r_direct = vec![0.0; n];
+    let mut ds = vec![0.0; dim];
     for rollout in noise {
         let mut s = rollout[0];
-        let mut ds = vec![0.0; dim];
+        ds.iter_mut().for_each(|d| *d = 0.0);
         for step in 0..spec.burn_in + spec.steps {
             if spec.horizon > 0 && step % spec.horizon == 0 {
                 ds.iter_mut().for_each(|d| *d = 0.0);
             }
             let z = &rollout[1 + step * per_step..1 + (step + 1) * per_step];
             let counted = step >= spec.burn_in;
-            let mut psis: Vec<Theta> = Vec::with_capacity(n);
+            rbf_into(s, centres, &mut psis);
             let (mut r_coeff_s, mut s_coeff, mut drift_a, mut reward) = (0.0, 0.0, 0.0, 0.0);
-            let mut r_direct = vec![0.0; n];
-            let mut b_direct = vec![0.0; n];
             for i in 0..n {
                 let c = &env.policy_centres[i];
-                let psi: Theta = std::array::from_fn(|m| rbf(s, c[m]));
+                let psi = &psis[i * POLICY_FEATURES..(i + 1) * POLICY_FEATURES];
+                // d psi_m / ds = -(s - c_m) / variance * psi_m.
                 let deta: f64 = (0..POLICY_FEATURES)
-                    .map(|m| thetas[i][m] * rbf_ds(s, c[m]))
+                    .map(|m| thetas[i][m] * (-(s - c[m]) / RBF_VARIANCE * psi[m]))
                     .sum();
-                let a = policy::mean(&thetas[i], &psi) + sigma * z[i];
+                let eta: f64 = thetas[i].iter().zip(psi).map(|(t, p)| t * p).sum();
+                let a = eta + sigma * z[i];
                 let [k0, ka, ks] = env.k[i];
                 reward += k0 + ka * a * a + ks * s * s;
                 r_direct[i] = 2.0 * ka * a;
                 r_coeff_s += 2.0 * ka * a * deta;
-                b_direct[i] = env.b[i];
                 s_coeff += env.b[i] * deta;
                 drift_a += env.b[i] * a;
-                psis.push(psi);
             }
             if counted {
                 value += sign * reward / n as f64;
@@ -149,7 +157,7 @@ fn pathwise_gradient(
                 for i in 0..n {
                     for m in 0..POLICY_FEATURES {
                         let idx = i * POLICY_FEATURES + m;
-                        grad[idx] += scale * (r_direct[i] * psis[i][m] + coeff_ds * ds[idx]);
+                        grad[idx] += scale * (r_direct[i] * psis[idx] + coeff_ds * ds[idx]);
                     }
                 }
             }
@@ -157,7 +165,7 @@ fn pathwise_gradient(
             for i in 0..n {
                 for m in 0..POLICY_FEATURES {
                     let idx = i * POLICY_FEATURES + m;
-                    ds[idx] = alpha * ds[idx] + b_direct[i] * psis[i][m];
+                    ds[idx] = alpha * ds[idx] + env.b[i] * psis[idx];
                 }
             }
             s = env.phi * s.abs() + drift_a + env.noise_scale() * z[n];

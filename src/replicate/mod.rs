@@ -280,8 +280,11 @@ impl<'a> Progress<'a> {
 
     /// Every job on the pool; `None` for a job cut short by `cancelled`.
     fn run_all(&self, jobs: &[Job], cancelled: &AtomicBool) -> Vec<Option<Done>> {
+        // One job per task (`with_max_len(1)`): a core that runs out of work takes the next
+        // job, never waits on a batch of long ones queued behind another core's.
         let results = jobs
             .par_iter()
+            .with_max_len(1)
             .map(|job| {
                 if cancelled.load(Ordering::SeqCst) {
                     return None;
