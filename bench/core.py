@@ -145,13 +145,15 @@ def workloads(sizes):
     return out
 
 
-def one(binary, impl, w):
+def one(binary, impl, w, baseline=None):
     if impl == "rust":
         cmd = [binary, "bench-core"] + w["args"]
+    elif impl == "baseline":
+        cmd = [baseline, "bench-core"] + w["args"]
     else:
         cmd = [sys.executable, NUMPY_SIM, "time"] + w["args"]
     rows = run_json(cmd)
-    if len(rows) != 1 or rows[0].get("impl") != impl:
+    if len(rows) != 1 or rows[0].get("impl") != ("rust" if impl == "baseline" else impl):
         raise Failure(f"expected one {impl} timing from `{' '.join(cmd)}`, got {rows}")
     row = rows[0]
     if row["workload"] == "replicate":
@@ -162,6 +164,34 @@ def one(binary, impl, w):
                 raise Failure(f"the {impl} replicate workload is not numpy_sim's: {key} "
                               f"{row.get(key)!r} != {want!r}")
     return row
+
+
+def replicate_walls(binary, baseline):
+    """`netmarl replicate` with its defaults, the baseline first, then --bin; prints and
+    returns the wall times (each process's own, on every core)."""
+    print()
+    print("## netmarl replicate with its defaults (20 seeds x 50,000 steps, both critics), "
+          "each binary once, every core")
+    print()
+    print("| binary | wall (s) | CPU (s) | CPU / wall |")
+    print("|---|---:|---:|---:|")
+    walls = {}
+    for name, b in (("baseline", baseline), ("this build", binary)):
+        with tempfile.TemporaryDirectory(prefix="netmarl-replicate-") as out:
+            t0 = time.perf_counter()
+            c0 = os.times()
+            proc = subprocess.run([b, "replicate", "--out", out], capture_output=True, text=True)
+            c1 = os.times()
+            wall = time.perf_counter() - t0
+            if proc.returncode != 0:
+                raise Failure(f"`{b} replicate` exited {proc.returncode}:\n{proc.stderr[-2000:]}")
+        cpu = (c1.children_user - c0.children_user) + (c1.children_system - c0.children_system)
+        walls[name] = wall
+        print(f"| {name} | {wall:.1f} | {cpu:.1f} | {cpu / wall:.2f} |")
+    print()
+    print(f"this build's wall / the baseline's: {walls['this build'] / walls['baseline']:.2f} "
+          f"({walls['baseline'] / walls['this build']:.1f}x faster)")
+    return walls
 
 
 def fmt_rate(x):
@@ -176,7 +206,15 @@ def main():
     p.add_argument("--tol", type=float, default=1e-9,
                    help="verify tolerance on |numpy - rust| / max(1, |rust|)")
     p.add_argument("--json", metavar="FILE", help="also write every timing and report here")
+    p.add_argument("--baseline", metavar="BIN",
+                   help="an earlier netmarl release binary, timed beside --bin in the same "
+                        "interleaved repetitions (the before/after comparison)")
+    p.add_argument("--replicate-wall", action="store_true",
+                   help="also time `netmarl replicate` with its defaults, --bin and --baseline "
+                        "one after the other (several minutes)")
     args = p.parse_args()
+    if args.replicate_wall and not args.baseline:
+        p.error("--replicate-wall needs --baseline")
     sizes = dict(QUICK if args.quick else FULL)
     if args.reps is not None:
         if args.reps < 1:
@@ -185,6 +223,11 @@ def main():
     binary = os.path.abspath(args.bin)
     if not os.access(binary, os.X_OK):
         raise Failure(f"{args.bin} is not an executable (build with cargo build --release --locked)")
+    baseline = None
+    if args.baseline:
+        baseline = os.path.abspath(args.baseline)
+        if not os.access(baseline, os.X_OK):
+            raise Failure(f"--baseline {args.baseline} is not an executable")
     started = time.perf_counter()
     version = subprocess.run([binary, "--version"], capture_output=True, text=True).stdout.strip()
     blas = ", ".join(f"{v}={os.environ.get(v)}" for v in
@@ -192,6 +235,8 @@ def main():
     print(f"# marl-core vs numpy ({'quick' if args.quick else 'full'} sizes)")
     print()
     print(f"- Rust: {version} ({binary}), single-threaded (NetworkedSim::step)")
+    if baseline:
+        print(f"- baseline: {baseline} (an earlier build, same workloads, same repetitions)")
     print(f"- numpy {np.__version__} on Python {platform.python_version()} "
           f"({platform.python_implementation()}), {blas}")
     print(f"- machine: {platform.machine()}, {os.cpu_count()} CPUs, {platform.platform()}, "
@@ -208,17 +253,24 @@ def main():
     print()
 
     ws = workloads(sizes)
-    results = {id(w): {"rust": [], "numpy": []} for w in ws}
+    impls = ["rust", "numpy"] + (["baseline"] if baseline else [])
+    results = {id(w): {impl: [] for impl in impls} for w in ws}
     for rep in range(sizes["reps"]):
-        order = ("rust", "numpy") if rep % 2 == 0 else ("numpy", "rust")
+        # Rotate the order every repetition so that machine noise hits every binary.
+        order = impls[rep % len(impls):] + impls[:rep % len(impls)]
         for w in ws:
             for impl in order:
-                results[id(w)][impl].append(one(binary, impl, w))
+                results[id(w)][impl].append(one(binary, impl, w, baseline))
     print(f"## timings: medians of {sizes['reps']} interleaved repetitions "
           f"(sim step: {sizes['steps']} timed rounds after {sizes['warmup']} warm-up rounds)")
     print()
-    print("| workload | N | Rust steps/s | numpy steps/s | ratio Rust/numpy (range) |")
-    print("|---|---:|---:|---:|---:|")
+    if baseline:
+        print("| workload | N | Rust steps/s | numpy steps/s | ratio Rust/numpy (range) | "
+              "baseline steps/s | baseline/numpy | Rust/baseline (range) |")
+        print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    else:
+        print("| workload | N | Rust steps/s | numpy steps/s | ratio Rust/numpy (range) |")
+        print("|---|---:|---:|---:|---:|")
     summary = []
     for w in ws:
         r = results[id(w)]
@@ -232,8 +284,16 @@ def main():
                         "rust": r["rust"], "numpy": r["numpy"]})
         note = f" [diverged and restarted: rust {restarts[0]}, numpy {restarts[1]}]" \
             if any(restarts) else ""
-        print(f"| {w['name']}{note} | {w['n']} | {fmt_rate(rust)} | {fmt_rate(nump)} | "
-              f"{rust / nump:.1f}x ({min(paired):.1f}-{max(paired):.1f}) |")
+        line = (f"| {w['name']}{note} | {w['n']} | {fmt_rate(rust)} | {fmt_rate(nump)} | "
+                f"{rust / nump:.1f}x ({min(paired):.1f}-{max(paired):.1f}) |")
+        if baseline:
+            base = statistics.median(x["steps_per_s"] for x in r["baseline"])
+            speed = [a["steps_per_s"] / b["steps_per_s"] for a, b in zip(r["rust"], r["baseline"])]
+            summary[-1].update({"baseline_steps_per_s": base, "baseline": r["baseline"],
+                                "speedup_over_baseline": rust / base, "paired_speedups": speed})
+            line += (f" {fmt_rate(base)} | {base / nump:.1f}x | {rust / base:.1f}x "
+                     f"({min(speed):.1f}-{max(speed):.1f}) |")
+        print(line)
     print()
     print("steps/s = rounds of NetworkedSim::step per second (a round: plant step, TD and "
           "actor step of every agent, consensus over the round's random graph, next actions, "
@@ -242,13 +302,17 @@ def main():
         print()
         print(f"replicate workload: {numpy_sim.REPLICATE_DEFINITION}. Here S = "
               f"{sizes['replicate_steps']}; steps/s counts all 5 x (S + 1) rounds.")
+    walls = None
+    if args.replicate_wall:
+        walls = replicate_walls(binary, baseline)
     print()
     print(f"load average at end {os.getloadavg()[0]:.2f}; wall time "
           f"{time.perf_counter() - started:.1f} s")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"numpy": np.__version__, "python": platform.python_version(),
-                       "rust": version, "verify": reports, "timings": summary}, f, indent=1)
+                       "rust": version, "verify": reports, "timings": summary,
+                       "replicate_wall_s": walls}, f, indent=1)
     return 0
 
 

@@ -9,15 +9,25 @@
 #     measured in the same run, RSS per agent, gossip bytes per agent per round
 #     (`netmarl bench-net`).
 # Output is also saved under target/bench/ (markdown + JSON).
+#
+# `--baseline BIN` (e.g. a release binary kept from before a change) times BIN beside
+# this build in the same interleaved repetitions and, in a full run, also times
+# `netmarl replicate` with its defaults on both (several more minutes).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 quick=0
-for a in "$@"; do
-  case "$a" in
+baseline=()
+while [ $# -gt 0 ]; do
+  case "$1" in
     --quick) quick=1 ;;
-    -h|--help) sed -n '2,11p' "$0"; exit 0 ;;
-    *) echo "error: unknown argument $a (use --quick or nothing)" >&2; exit 2 ;;
+    --baseline)
+      [ $# -ge 2 ] || { echo "error: --baseline needs a binary" >&2; exit 2; }
+      [ -x "$2" ] || { echo "error: --baseline $2 is not an executable" >&2; exit 2; }
+      baseline=(--baseline "$(cd "$(dirname "$2")" && pwd)/$(basename "$2")"); shift ;;
+    -h|--help) sed -n '2,15p' "$0"; exit 0 ;;
+    *) echo "error: unknown argument $1 (use --quick, --baseline BIN or nothing)" >&2; exit 2 ;;
   esac
+  shift
 done
 command -v cargo >/dev/null || { echo "error: cargo not found: install the Rust toolchain (rustup)" >&2; exit 1; }
 command -v python3 >/dev/null || { echo "error: python3 not found" >&2; exit 1; }
@@ -32,10 +42,12 @@ out=target/bench
 mkdir -p "$out"
 echo "bench: machine: $(nproc) CPUs, $(awk '/MemTotal/ {printf "%.0f GiB", $2/1048576}' /proc/meminfo), $(uname -sr), load $(cut -d' ' -f1-3 /proc/loadavg)"
 if [ "$quick" = 1 ]; then
-  python3 bench/core.py --bin "$bin" --quick --json "$out/core.json" | tee "$out/core.md"
+  python3 bench/core.py --bin "$bin" --quick "${baseline[@]}" --json "$out/core.json" | tee "$out/core.md"
   "$bin" bench-net --n 5 --secure-n 4 --processes-n 4 --rounds 200 --pings 200 2>"$out/net.log" | tee "$out/net.md"
 else
-  python3 bench/core.py --bin "$bin" --json "$out/core.json" | tee "$out/core.md"
+  wall=()
+  [ ${#baseline[@]} -gt 0 ] && wall=(--replicate-wall)
+  python3 bench/core.py --bin "$bin" "${baseline[@]}" "${wall[@]}" --json "$out/core.json" | tee "$out/core.md"
   "$bin" bench-net 2>"$out/net.log" | tee "$out/net.md"
 fi
 echo "bench: done; tables in $out/core.md and $out/net.md (zenoh's log in $out/net.log)"

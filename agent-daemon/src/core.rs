@@ -24,6 +24,7 @@ use std::time::Duration;
 
 use marl_core::critic::CriticPoint;
 use marl_core::nalgebra::DVector;
+use marl_core::topology::Graph;
 use marl_core::{Agent, AgentError, AgentSnapshot, Observation, Received};
 use protocol::{
     ActionMsg, AgentView, Deadlines, GossipMsg, PROTOCOL_VERSION, PlantMsg, Reject, RewardMsg,
@@ -139,6 +140,11 @@ pub struct AgentCore {
     n: usize,
     /// The fixed point whose `Q` the view reports.
     probe: CriticPoint,
+    /// Two critic points: a round's is recomputed in the one the round before last used
+    /// (the agent holds only its previous round's), so a round builds none.
+    points: [Arc<CriticPoint>; 2],
+    /// The intended graph of the round, rebuilt in place.
+    graph: Graph,
     /// The longest a round waits for gossip (the configured deadline; in clock mode at
     /// most half the plant's period, so the action makes the next tick).
     gossip_deadline: Duration,
@@ -217,11 +223,15 @@ impl AgentCore {
         if spec.timing.period_ms > 0 {
             gossip_deadline = gossip_deadline.min(Duration::from_millis(spec.timing.period_ms) / 2);
         }
+        let point = || Arc::new(CriticPoint::empty(agent.model().cfg.critic, n));
+        let points = [point(), point()];
         let mut core = Self {
             agent,
             me,
             n,
             probe,
+            points,
+            graph: Graph::default(),
             gossip_deadline,
             deadlines: spec.timing.deadlines,
             records: vec![PeerRecord::default(); n],
@@ -484,9 +494,19 @@ impl AgentCore {
         out: &mut Vec<Command>,
     ) -> Outcome {
         let model = self.agent.model().clone();
-        let point = Arc::new(model.point(obs.s, &obs.actions, &obs.means));
-        let graph = model.topology.graph(obs.round);
-        let gossip = match self.agent.observe(&obs, reward, point.clone(), &graph) {
+        let slot = &mut self.points[(obs.round % 2) as usize];
+        Arc::make_mut(slot).recompute(
+            &model.env,
+            model.cfg.critic,
+            model.cfg.sigma,
+            obs.s,
+            &obs.actions,
+            &obs.means,
+        );
+        let point = slot.clone();
+        model.topology.graph_into(obs.round, &mut self.graph);
+        let graph = &self.graph;
+        let gossip = match self.agent.observe(&obs, reward, point.clone(), graph) {
             Ok(g) => g,
             Err(AgentError::OutOfSequence(_)) => {
                 // Missed rounds (or a restart): a new chain begins with this observation.
@@ -499,7 +519,7 @@ impl AgentCore {
                         obs.round
                     ),
                 ));
-                self.agent.observe(&obs, reward, point, &graph)?
+                self.agent.observe(&obs, reward, point, graph)?
             }
             Err(e) => return Err(e),
         };

@@ -202,6 +202,26 @@ fn cancel_on_ctrl_c() -> Result<Arc<AtomicBool>> {
     Ok(cancelled)
 }
 
+/// What one step of a rollout (the J evaluation's, the direct search's) costs, in steps
+/// of a learning run at the same N (measured with `perf` on the replicate workload: a
+/// learning step at N = 20 averages ~13 µs over the ten algorithms, a search step ~1.6 µs,
+/// an evaluation step ~0.5 µs), so that the progress bar's ETA holds.
+const SEARCH_STEP: f64 = 0.12;
+const EVAL_STEP: f64 = 0.04;
+
+/// A J evaluation, in learning steps.
+fn eval_cost(spec: &ExperimentSpec) -> u64 {
+    let e = spec.eval;
+    (e.rollouts as f64 * (e.burn_in + e.steps) as f64 * EVAL_STEP) as u64
+}
+
+/// A baseline job (the direct search and two evaluations), in learning steps.
+fn baseline_cost(spec: &ExperimentSpec) -> u64 {
+    let s = spec.search;
+    let search = (s.iterations + 1) as f64 * s.rollouts as f64 * (s.burn_in + s.steps) as f64;
+    (search * SEARCH_STEP) as u64 + 2 * eval_cost(spec)
+}
+
 fn learn_jobs(jobs: &[Job]) -> u64 {
     jobs.iter()
         .filter(|j| matches!(j, Job::Learn { .. }))
@@ -257,9 +277,8 @@ struct Progress<'a> {
 
 impl<'a> Progress<'a> {
     fn new(spec: &'a ExperimentSpec, jobs: &[Job], started: Instant) -> Self {
-        // A baseline search costs about as much as a few thousand simulator steps: count
-        // it as `steps`.
-        let total = (learn_jobs(jobs) + spec.seeds) * spec.steps;
+        let total =
+            learn_jobs(jobs) * (spec.steps + eval_cost(spec)) + spec.seeds * baseline_cost(spec);
         let bar = ProgressBar::new(total);
         bar.set_style(
             ProgressStyle::with_template(
@@ -301,7 +320,7 @@ impl<'a> Progress<'a> {
         match job {
             Job::Baseline { seed } => {
                 let rec = experiment::run_baseline(spec, seed);
-                self.bar.inc(spec.steps);
+                self.bar.inc(baseline_cost(spec));
                 self.done(format!(
                     "baseline seed {seed}: J(0) = {:.4}, J* = {:.4}",
                     rec.j_zero, rec.j_star
@@ -334,6 +353,7 @@ impl<'a> Progress<'a> {
                         rec.j_final
                     ),
                 };
+                self.bar.inc(eval_cost(spec));
                 self.bar.set_message(what.clone());
                 self.done(what);
                 Some(Done::Run(Box::new(rec)))
