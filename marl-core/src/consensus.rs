@@ -148,6 +148,17 @@ pub fn disagreement_with<'a>(
     for i in 0..n {
         linalg::add(mean, w(i));
     }
+    disagreement_from_sum(n, w, mean)
+}
+
+/// [`disagreement_with`] when `sum` already holds `sum_i w(i)` (added in ascending i, as
+/// the simulator does while it mixes); `sum` is left holding the mean.
+pub fn disagreement_from_sum<'a>(
+    n: usize,
+    w: impl Fn(usize) -> &'a [f64],
+    sum: &mut [f64],
+) -> (f64, f64) {
+    let mean = sum;
     let inv = 1.0 / n as f64;
     mean.iter_mut().for_each(|m| *m *= inv);
     let (mut sq, mut max) = (0.0, 0.0f64);

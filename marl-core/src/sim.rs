@@ -15,6 +15,7 @@ use crate::centralized::Centralized;
 use crate::consensus;
 use crate::critic::CriticPoint;
 use crate::env::Plant;
+use crate::linalg;
 use crate::model::Model;
 use crate::rng::{self, Stream, StreamRng};
 use crate::topology::Graph;
@@ -252,6 +253,8 @@ impl NetworkedSim {
             .filter_map(|(&j, &f)| Some((j, self.agents[j].gossip()?.wt * f)))
             .collect();
         let (mut delivered, mut lost) = (0, 0);
+        // The critics' sum for the disagreement, added while each is in cache.
+        mean.fill(0.0);
         for i in 0..self.agents.len() {
             senders.clear();
             for &j in graph.neighbours(i) {
@@ -279,13 +282,14 @@ impl NetworkedSim {
                 }
             };
             self.mixed[i] = me.mix_with(senders.len(), get).is_some();
+            linalg::add(mean, me.w().as_slice());
         }
         for (slot, agent) in self.actions.iter_mut().zip(self.agents.iter_mut()) {
             *slot = agent.act()?;
         }
         let agents = &self.agents;
         let (disagreement, disagreement_max) =
-            consensus::disagreement_with(agents.len(), |i| agents[i].w().as_slice(), mean);
+            consensus::disagreement_from_sum(agents.len(), |i| agents[i].w().as_slice(), mean);
         let n = self.agents.len() as f64;
         let stats = RoundStats {
             round: self.round,

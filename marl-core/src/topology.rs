@@ -139,7 +139,15 @@ fn rebuild(
         nbrs[cursor[b]] = a;
         cursor[b] += 1;
     }
-    // Sort every row and drop duplicate edges, compacting the rows leftwards.
+    // Sort every row and drop duplicate edges, compacting the rows leftwards (nothing to
+    // do when every row is already strictly ascending).
+    if (0..n).all(|i| {
+        nbrs[offsets[i]..offsets[i + 1]]
+            .windows(2)
+            .all(|w| w[0] < w[1])
+    }) {
+        return;
+    }
     let mut write = 0;
     for i in 0..n {
         let (start, end) = (offsets[i], offsets[i + 1]);
@@ -281,6 +289,10 @@ impl Topology {
                     draw,
                 } = out;
                 sample_indices(&mut rng, self.pairs.len(), e, draw);
+                // In pair order every row fills in ascending order (a row x gets first the
+                // pairs (w, x), w < x, in ascending w, then (x, y) in ascending y), and the
+                // pairs are distinct: no row needs sorting or deduplicating.
+                draw.picked.sort_unstable();
                 let picked = &draw.picked;
                 rebuild(offsets, nbrs, cursor, self.n, e, |k| {
                     self.pairs[picked[k] as usize]
