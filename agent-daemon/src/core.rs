@@ -19,10 +19,9 @@
 //! instead of adding to it.
 
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
-use std::sync::Arc;
 use std::time::Duration;
 
-use marl_core::critic::CriticPoint;
+use marl_core::critic::{CriticPoint, RoundPoints};
 use marl_core::nalgebra::DVector;
 use marl_core::topology::Graph;
 use marl_core::{Agent, AgentError, AgentSnapshot, Observation, Received};
@@ -140,9 +139,8 @@ pub struct AgentCore {
     n: usize,
     /// The fixed point whose `Q` the view reports.
     probe: CriticPoint,
-    /// Two critic points: a round's is recomputed in the one the round before last used
-    /// (the agent holds only its previous round's), so a round builds none.
-    points: [Arc<CriticPoint>; 2],
+    /// The rounds' critic points, recomputed in place.
+    points: RoundPoints,
     /// The intended graph of the round, rebuilt in place.
     graph: Graph,
     /// The longest a round waits for gossip (the configured deadline; in clock mode at
@@ -223,8 +221,7 @@ impl AgentCore {
         if spec.timing.period_ms > 0 {
             gossip_deadline = gossip_deadline.min(Duration::from_millis(spec.timing.period_ms) / 2);
         }
-        let point = || Arc::new(CriticPoint::empty(agent.model().cfg.critic, n));
-        let points = [point(), point()];
+        let points = RoundPoints::new(agent.model().cfg.critic, n);
         let mut core = Self {
             agent,
             me,
@@ -494,16 +491,9 @@ impl AgentCore {
         out: &mut Vec<Command>,
     ) -> Outcome {
         let model = self.agent.model().clone();
-        let slot = &mut self.points[(obs.round % 2) as usize];
-        Arc::make_mut(slot).recompute(
-            &model.env,
-            model.cfg.critic,
-            model.cfg.sigma,
-            obs.s,
-            &obs.actions,
-            &obs.means,
-        );
-        let point = slot.clone();
+        let point = self
+            .points
+            .at(&model, obs.round, obs.s, &obs.actions, &obs.means);
         model.topology.graph_into(obs.round, &mut self.graph);
         let graph = &self.graph;
         let gossip = match self.agent.observe(&obs, reward, point.clone(), graph) {

@@ -261,6 +261,120 @@ struct Scratch {
     clipped_ids: Vec<usize>,
 }
 
+impl Scratch {
+    /// Fills `used` (in sender order) and `heard` with the usable received vectors: this
+    /// round's, of the critic's size `k`, from an intended neighbour, one per sender.
+    /// Returns how many were ignored.
+    fn select<'r>(
+        &mut self,
+        count: usize,
+        get: &impl Fn(usize) -> Received<'r>,
+        round: u64,
+        k: usize,
+        intended: &[usize],
+    ) -> usize {
+        let used = &mut self.used;
+        used.clear();
+        let mut ignored = 0;
+        for idx in 0..count {
+            let r = get(idx);
+            let ok = r.round == round
+                && r.wt.len() == k
+                && intended.binary_search(&r.id).is_ok()
+                && !used.iter().any(|u| u.id == r.id);
+            if ok {
+                used.push(Used {
+                    id: r.id,
+                    idx,
+                    degree: r.degree,
+                })
+            } else {
+                ignored += 1
+            }
+        }
+        used.sort_unstable_by_key(|u| u.id);
+        self.heard.clear();
+        self.heard.extend(used.iter().map(|u| Heard {
+            id: u.id,
+            degree: u.degree,
+        }));
+        ignored
+    }
+
+    /// Clipped copies of the used vectors over the norm cap, by sender (none in a normal
+    /// run, and none without a cap); the copies' buffers are reused.
+    fn clip<'r>(&mut self, cap: Option<f64>, get: &impl Fn(usize) -> Received<'r>, k: usize) {
+        self.clipped_ids.clear();
+        let Some(c) = cap else { return };
+        for u in &self.used {
+            let r = get(u.idx);
+            let norm = r.wt.norm();
+            if norm > c {
+                let slot = self.clipped_ids.len();
+                if self.clipped.len() == slot {
+                    self.clipped.push(DVector::zeros(k));
+                }
+                linalg::scale(self.clipped[slot].as_mut_slice(), c / norm, r.wt.as_slice());
+                self.clipped_ids.push(r.id);
+            }
+        }
+    }
+}
+
+/// `missing = intended \ heard` (both sorted: walked together).
+fn missing_into(intended: &[usize], heard: &[Heard], missing: &mut Vec<usize>) {
+    missing.clear();
+    let mut h = heard.iter().map(|x| x.id).peekable();
+    for &j in intended {
+        while h.next_if(|&x| x < j).is_some() {}
+        if h.next_if_eq(&j).is_none() {
+            missing.push(j);
+        }
+    }
+}
+
+/// Consensus (8) with the weights `row` into `w`, in one fused pass; returns the squared
+/// distance of `wt` to the neighbourhood mean. The row is in id order and so are the used
+/// vectors (`used_vector(pos)` the pos-th): walk both. Rows of up to 16 vectors (degree
+/// 15) are listed on the stack.
+fn weighted_mix<'v>(
+    w: &mut DVector<f64>,
+    wt: &'v DVector<f64>,
+    me: usize,
+    row: &[(usize, f64)],
+    used: &[Used],
+    used_vector: &impl Fn(usize) -> &'v DVector<f64>,
+    inv: f64,
+) -> f64 {
+    const ON_STACK: usize = 16;
+    let mut own = 0;
+    let mut next = 0;
+    let mut term = |pos: usize, j: usize| -> &'v [f64] {
+        if j == me {
+            own = pos;
+            wt.as_slice()
+        } else {
+            debug_assert_eq!(used[next].id, j, "row and used vectors in step");
+            next += 1;
+            used_vector(next - 1).as_slice()
+        }
+    };
+    if row.len() <= ON_STACK {
+        let mut terms: [(f64, &[f64]); ON_STACK] = [(0.0, &[]); ON_STACK];
+        for (pos, &(j, c)) in row.iter().enumerate() {
+            terms[pos] = (c, term(pos, j));
+        }
+        linalg::mix_fused(w.as_mut_slice(), &terms[..row.len()], own, inv)
+    } else {
+        let terms: Vec<(f64, &[f64])> = row
+            .iter()
+            .enumerate()
+            .map(|(pos, &(j, c))| (c, term(pos, j)))
+            .collect();
+        linalg::mix_fused(w.as_mut_slice(), &terms, own, inv)
+    }
+}
+
 /// One agent of the networked actor-critic.
 ///
 /// A round allocates nothing: the vectors and lists it works on are owned by the agent and
@@ -524,43 +638,9 @@ impl Agent {
         } = self;
         let me = *me;
         let k = model.k;
-        // The usable vectors: this round's, of the critic's size, from an intended
-        // neighbour, one per sender; in sender order.
-        let used = &mut scratch.used;
-        used.clear();
-        let mut ignored = 0;
-        for idx in 0..count {
-            let r = get(idx);
-            let ok = r.round == pending.round
-                && r.wt.len() == k
-                && intended.binary_search(&r.id).is_ok()
-                && !used.iter().any(|u| u.id == r.id);
-            if ok {
-                used.push(Used {
-                    id: r.id,
-                    idx,
-                    degree: r.degree,
-                })
-            } else {
-                ignored += 1
-            }
-        }
-        used.sort_unstable_by_key(|u| u.id);
-        scratch.heard.clear();
-        scratch.heard.extend(used.iter().map(|u| Heard {
-            id: u.id,
-            degree: u.degree,
-        }));
+        let ignored = scratch.select(count, &get, pending.round, k, intended);
         let heard = &scratch.heard;
-        // Intended neighbours not heard: both lists are sorted, walk them together.
-        report.missing.clear();
-        let mut h = heard.iter().map(|x| x.id).peekable();
-        for &j in intended.iter() {
-            while h.next_if(|&x| x < j).is_some() {}
-            if h.next_if_eq(&j).is_none() {
-                report.missing.push(j);
-            }
-        }
+        missing_into(intended, heard, &mut report.missing);
         consensus::weights_into(
             model.cfg.weights,
             me,
@@ -568,26 +648,8 @@ impl Agent {
             heard,
             &mut report.weights,
         );
-        // Vectors over the norm cap are mixed as clipped copies (none in a normal run).
-        scratch.clipped_ids.clear();
-        if let Some(c) = model.cfg.clip_norm {
-            for u in used.iter() {
-                let r = get(u.idx);
-                let norm = r.wt.norm();
-                if norm > c {
-                    let slot = scratch.clipped_ids.len();
-                    if scratch.clipped.len() == slot {
-                        scratch.clipped.push(DVector::zeros(k));
-                    }
-                    linalg::scale(
-                        scratch.clipped[slot].as_mut_slice(),
-                        c / norm,
-                        r.wt.as_slice(),
-                    );
-                    scratch.clipped_ids.push(r.id);
-                }
-            }
-        }
+        scratch.clip(model.cfg.clip_norm, &get, k);
+        let used = &scratch.used;
         let (clipped, clipped_ids) = (&scratch.clipped, &scratch.clipped_ids);
         // The k-th used vector, clipped where it was over the cap.
         let used_vector = |pos: usize| -> &DVector<f64> {
@@ -599,38 +661,7 @@ impl Agent {
         };
         let inv = 1.0 / (used.len() + 1) as f64;
         report.disagreement = match model.cfg.mixing {
-            MixRule::Weighted => {
-                // The row is in id order and so are the used vectors: walk both. Rows
-                // of up to 16 vectors (degree 15) are listed on the stack.
-                const ON_STACK: usize = 16;
-                let mut own = 0;
-                let mut next = 0;
-                let mut term = |pos: usize, j: usize| -> &[f64] {
-                    if j == me {
-                        own = pos;
-                        wt.as_slice()
-                    } else {
-                        debug_assert_eq!(used[next].id, j, "row and used vectors in step");
-                        next += 1;
-                        used_vector(next - 1).as_slice()
-                    }
-                };
-                let row = &report.weights;
-                if row.len() <= ON_STACK {
-                    let mut terms: [(f64, &[f64]); ON_STACK] = [(0.0, &[]); ON_STACK];
-                    for (pos, &(j, c)) in row.iter().enumerate() {
-                        terms[pos] = (c, term(pos, j));
-                    }
-                    linalg::mix_fused(w.as_mut_slice(), &terms[..row.len()], own, inv)
-                } else {
-                    let terms: Vec<(f64, &[f64])> = row
-                        .iter()
-                        .enumerate()
-                        .map(|(pos, &(j, c))| (c, term(pos, j)))
-                        .collect();
-                    linalg::mix_fused(w.as_mut_slice(), &terms, own, inv)
-                }
-            }
+            MixRule::Weighted => weighted_mix(w, wt, me, &report.weights, used, &used_vector, inv),
             MixRule::Trimmed(_) | MixRule::Median => {
                 let others: Vec<&DVector<f64>> = (0..used.len()).map(used_vector).collect();
                 let sum = &mut scratch.sum;

@@ -5,12 +5,15 @@
 //! round's TD step and actor step. It is a pure function of the observation message, so
 //! every process that computes it gets the same bits.
 
+use std::sync::Arc;
+
 use nalgebra::DVector;
 
 use crate::config::CriticPreset;
 use crate::env::{Environment, PAPER_K, POLICY_FEATURES};
 use crate::features::{self, rbf_into};
 use crate::linalg;
+use crate::model::Model;
 use crate::policy::Theta;
 
 /// Number of state-value RBFs of the `compat` preset.
@@ -72,6 +75,37 @@ pub fn point(
     let mut p = CriticPoint::empty(preset, env.n);
     p.recompute(env, preset, sigma, s, a, means);
     p
+}
+
+/// The critic points of consecutive rounds without building one per round: round k's is
+/// recomputed in the one round k-2 used, which no agent holds any more (an agent keeps
+/// only its previous round's), so `Arc::make_mut` does not copy. If one is still held
+/// (an agent skipped a round), it copies: the values are right either way.
+#[derive(Clone, Debug)]
+pub struct RoundPoints([Arc<CriticPoint>; 2]);
+
+impl RoundPoints {
+    /// Two empty points for `preset` at `n` agents.
+    pub fn new(preset: CriticPreset, n: usize) -> Self {
+        Self([
+            Arc::new(CriticPoint::empty(preset, n)),
+            Arc::new(CriticPoint::empty(preset, n)),
+        ])
+    }
+
+    /// The point of `round` at `(s, a, means)`: `model.point(s, a, means)`, shared.
+    pub fn at(
+        &mut self,
+        model: &Model,
+        round: u64,
+        s: f64,
+        a: &[f64],
+        means: &[f64],
+    ) -> Arc<CriticPoint> {
+        let slot = &mut self.0[(round % 2) as usize];
+        Arc::make_mut(slot).recompute(&model.env, model.cfg.critic, model.cfg.sigma, s, a, means);
+        slot.clone()
+    }
 }
 
 impl CriticPoint {

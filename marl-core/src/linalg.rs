@@ -80,12 +80,6 @@ pub fn dot2(a: &[f64], b: &[f64], w: &[f64]) -> (f64, f64) {
     (combine(pa, pb, tp), combine(qa, qb, tq))
 }
 
-/// `||a||²`.
-#[inline]
-pub fn norm2(a: &[f64]) -> f64 {
-    dot(a, a)
-}
-
 /// `||a - b||²`.
 #[inline]
 pub fn dist2(a: &[f64], b: &[f64]) -> f64 {
@@ -116,33 +110,6 @@ pub fn dist2_scaled(a: &[f64], b: &[f64], inv: f64) -> f64 {
     )
 }
 
-/// How many entries are not within `[-limit, limit]` (NaN counts as outside).
-#[inline]
-pub fn count_beyond(a: &[f64], limit: f64) -> usize {
-    let mut acc = [0u64; LANES];
-    let a8 = a.chunks_exact(LANES);
-    let ra = a8.remainder();
-    for x in a8 {
-        for l in 0..LANES {
-            acc[l] += u64::from(x[l].is_nan() | (x[l].abs() > limit));
-        }
-    }
-    let rest = ra.iter().filter(|x| x.is_nan() || x.abs() > limit).count();
-    acc.iter().sum::<u64>() as usize + rest
-}
-
-/// `out = w + alpha * x`.
-#[inline]
-pub fn add_scaled(out: &mut [f64], w: &[f64], alpha: f64, x: &[f64]) {
-    assert!(
-        out.len() == w.len() && out.len() == x.len(),
-        "lengths differ"
-    );
-    for ((o, w), x) in out.iter_mut().zip(w).zip(x) {
-        *o = w + alpha * x;
-    }
-}
-
 /// `out = c * v`.
 #[inline]
 pub fn scale(out: &mut [f64], c: f64, v: &[f64]) {
@@ -158,33 +125,6 @@ pub fn axpy(out: &mut [f64], c: f64, v: &[f64]) {
     assert_eq!(out.len(), v.len(), "lengths differ");
     for (o, v) in out.iter_mut().zip(v) {
         *o += c * v;
-    }
-}
-
-/// `out += c * v` and `sum += v` in one pass over `v` (a consensus step's weighted sum
-/// and its plain sum, for the neighbourhood mean).
-#[inline]
-pub fn axpy_and_add(out: &mut [f64], sum: &mut [f64], c: f64, v: &[f64]) {
-    assert!(
-        out.len() == v.len() && sum.len() == v.len(),
-        "lengths differ"
-    );
-    for ((o, s), v) in out.iter_mut().zip(sum.iter_mut()).zip(v) {
-        *o += c * v;
-        *s += v;
-    }
-}
-
-/// `out = c * v` and `sum += v` in one pass over `v`.
-#[inline]
-pub fn scale_and_add(out: &mut [f64], sum: &mut [f64], c: f64, v: &[f64]) {
-    assert!(
-        out.len() == v.len() && sum.len() == v.len(),
-        "lengths differ"
-    );
-    for ((o, s), v) in out.iter_mut().zip(sum.iter_mut()).zip(v) {
-        *o = c * v;
-        *s += v;
     }
 }
 
@@ -288,17 +228,8 @@ mod tests {
             assert!(close(dist2(&a, &b), d));
             let ds: f64 = a.iter().zip(&b).map(|(x, y)| (x - y * 0.25).powi(2)).sum();
             assert!(close(dist2_scaled(&a, &b, 0.25), ds));
-            let big = a.iter().filter(|x| x.abs() > 2.0).count();
-            assert_eq!(count_beyond(&a, 2.0), big);
-            assert!(close(norm2(&a), a.iter().map(|x| x * x).sum()));
-            let mut out = vec![0.0; len];
-            add_scaled(&mut out, &w, 0.5, &a);
-            assert!(
-                out.iter()
-                    .zip(&w)
-                    .zip(&a)
-                    .all(|((o, w), a)| *o == w + 0.5 * a)
-            );
+
+            let out: Vec<f64> = w.iter().zip(&a).map(|(w, a)| w + 0.5 * a).collect();
             for terms in [1, 2, 5, 19] {
                 let vs: Vec<Vec<f64>> = (0..terms).map(|_| random(len, &mut rng)).collect();
                 let cs: Vec<f64> = (0..terms).map(|_| rng.random()).collect();
@@ -328,14 +259,7 @@ mod tests {
             let mut checked = vec![0.0; len];
             let bad = add_scaled_checked(&mut checked, &w, 0.5, &a, 2.0);
             assert_eq!(checked, out);
-            assert_eq!(bad, count_beyond(&out, 2.0));
-            let mut sum = b.clone();
-            scale_and_add(&mut out, &mut sum, 2.0, &a);
-            axpy_and_add(&mut out, &mut sum, -1.0, &w);
-            for k in 0..len {
-                assert_eq!(out[k], 2.0 * a[k] + -w[k]);
-                assert_eq!(sum[k], b[k] + a[k] + w[k]);
-            }
+            assert_eq!(bad, out.iter().filter(|x| x.abs() > 2.0).count());
         }
     }
 }

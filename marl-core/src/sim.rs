@@ -13,7 +13,7 @@ use rand::Rng;
 use crate::agent::{Action, Agent, AgentError, MixReport, Observation, Received};
 use crate::centralized::Centralized;
 use crate::consensus;
-use crate::critic::CriticPoint;
+use crate::critic::{CriticPoint, RoundPoints};
 use crate::env::Plant;
 use crate::linalg;
 use crate::model::Model;
@@ -126,9 +126,7 @@ struct RoundBuffers {
     /// The observation, rewritten in place.
     obs: Observation,
     rewards: Vec<f64>,
-    /// Two critic points: round k's is written into the one round k-2 used, which no
-    /// agent holds any more (each holds only its previous round's).
-    points: [Arc<CriticPoint>; 2],
+    points: RoundPoints,
     graph: Graph,
     /// Senders whose gossip reaches the agent being mixed.
     delivered: Vec<usize>,
@@ -139,7 +137,6 @@ struct RoundBuffers {
 impl RoundBuffers {
     fn new(model: &Model) -> Self {
         let n = model.cfg.n;
-        let point = || Arc::new(CriticPoint::empty(model.cfg.critic, n));
         Self {
             obs: Observation {
                 round: 0,
@@ -149,7 +146,7 @@ impl RoundBuffers {
                 s_next: 0.0,
             },
             rewards: Vec::with_capacity(n),
-            points: [point(), point()],
+            points: RoundPoints::new(model.cfg.critic, n),
             graph: Graph::default(),
             delivered: Vec::with_capacity(n),
             mean: vec![0.0; model.k],
@@ -171,16 +168,8 @@ impl RoundBuffers {
         obs.means.clear();
         obs.means.extend(actions.iter().map(|x| x.eta));
         (obs.s, obs.s_next) = plant.step_into(&model.env, &obs.actions, &mut self.rewards);
-        let slot = &mut self.points[(round % 2) as usize];
-        Arc::make_mut(slot).recompute(
-            &model.env,
-            model.cfg.critic,
-            model.cfg.sigma,
-            obs.s,
-            &obs.actions,
-            &obs.means,
-        );
-        slot.clone()
+        self.points
+            .at(model, round, obs.s, &obs.actions, &obs.means)
     }
 }
 

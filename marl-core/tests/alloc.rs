@@ -1,13 +1,11 @@
 //! A steady-state round allocates nothing: counted by a counting global allocator
 //! (`allocation-counter`, test-only) on the thread that runs the round.
 
-use std::sync::Arc;
-
 use allocation_counter::measure;
 use marl_core::Model;
 use marl_core::agent::{Agent, Observation, Received};
 use marl_core::config::{ActorKind, CriticPreset, RunConfig, WeightRule};
-use marl_core::critic::CriticPoint;
+use marl_core::critic::RoundPoints;
 use marl_core::env::Plant;
 use marl_core::sim::{CentralizedSim, NetworkedSim};
 use marl_core::topology::Graph;
@@ -100,10 +98,7 @@ fn an_agent_driven_as_the_daemon_drives_it_allocates_nothing_after_warm_up() {
         let s0 = plant.state();
         agent.start(s0);
         others.iter_mut().for_each(|a| a.start(s0));
-        let mut points = [
-            Arc::new(CriticPoint::empty(model.cfg.critic, n)),
-            Arc::new(CriticPoint::empty(model.cfg.critic, n)),
-        ];
+        let mut points = RoundPoints::new(model.cfg.critic, n);
         let mut graph = Graph::default();
         let mut obs = Observation {
             round: 0,
@@ -126,7 +121,6 @@ fn an_agent_driven_as_the_daemon_drives_it_allocates_nothing_after_warm_up() {
             }
             obs.round = round;
             (obs.s, obs.s_next) = plant.step_into(&model.env, &obs.actions, &mut rewards);
-            let slot = &mut points[(round % 2) as usize];
             let mut step = |count: bool, f: &mut dyn FnMut()| {
                 if count && round >= WARMUP {
                     counted += measure(&mut *f).count_total;
@@ -135,18 +129,12 @@ fn an_agent_driven_as_the_daemon_drives_it_allocates_nothing_after_warm_up() {
                 }
             };
             // The daemon's calls, counted: the round's point and graph, observe, gossip.
+            let mut point = None;
             step(true, &mut || {
-                Arc::make_mut(slot).recompute(
-                    &model.env,
-                    model.cfg.critic,
-                    model.cfg.sigma,
-                    obs.s,
-                    &obs.actions,
-                    &obs.means,
-                );
+                point = Some(points.at(&model, round, obs.s, &obs.actions, &obs.means));
                 model.topology.graph_into(round, &mut graph);
             });
-            let point = slot.clone();
+            let point = point.expect("computed");
             let mut sent = false;
             step(true, &mut || {
                 sent = agent
