@@ -778,12 +778,14 @@ impl PlantCore {
                 }
             }
             // Lost or late from a live agent: hold, for a few rounds; from one gone, or
-            // missing for longer: its safe value, 0.
+            // missing for longer: its safe value, 0. An action that arrived is applied
+            // whatever the liveliness view says (the token may lag a reconnect): applying
+            // anything else would teach the agent from an action it did not take.
             if missing.last() == Some(&i) {
                 self.missed_in_a_row[i] = self.missed_in_a_row[i].saturating_add(1);
-            }
-            if !self.alive.contains(&i) || self.missed_in_a_row[i] > HOLD_ROUNDS {
-                self.held[i] = (0.0, 0.0);
+                if !self.alive.contains(&i) || self.missed_in_a_row[i] > HOLD_ROUNDS {
+                    self.held[i] = (0.0, 0.0);
+                }
             }
             (actions[i], means[i]) = self.held[i];
             edge.wait_ms = millis(rec.wait(self.timing.deadlines, cap, PLANT_FLOOR_CLEAN));

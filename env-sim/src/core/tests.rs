@@ -659,6 +659,32 @@ fn a_missing_action_of_a_live_agent_is_held_and_of_a_gone_one_reads_zero() {
 }
 
 #[test]
+fn an_action_that_arrived_is_applied_even_while_its_agents_token_is_not_seen() {
+    let mut sim = Sim::started(&spec(N));
+    sim.full_round();
+    // Agent 2's token is gone (a liveliness flap, a reconnect), yet its action arrives.
+    sim.ev(Event::Alive {
+        agent: 2,
+        up: false,
+    });
+    let sent = action(1, 2);
+    // Its action first: the round closes once the live agents 0 and 1 answered.
+    let out = sim.answer(&[2, 0, 1]);
+    let (round, _, actions, means, _, missing) = steps(&out)[0].clone();
+    assert_eq!(round, 1);
+    assert_eq!(
+        missing,
+        Vec::<usize>::new(),
+        "its action was applied: not missing"
+    );
+    assert_eq!(
+        (actions[2], means[2]),
+        (sent.a, sent.eta),
+        "applied as sent"
+    );
+}
+
+#[test]
 fn a_live_agents_missing_action_is_held_for_hold_rounds_then_reads_zero() {
     let mut sim = Sim::started(&spec(N));
     sim.full_round();
