@@ -1,8 +1,9 @@
 //! Wire types and the one validating decode path.
 //!
-//! Every message carries the protocol version `v`. Decoders check, in order: size cap,
-//! shape, version, sender id in the key == id in the payload, addressee, dimensions
-//! from the run spec, finiteness, and the round window. A failure is a [`Reject`] reason,
+//! Every message carries the protocol version `v`. Decoders check: size cap, shape,
+//! version, sender id in the key == id in the payload, addressee, dimensions from the run
+//! spec, finiteness, and the round window (each decoder's exact order is in
+//! docs/PLANT-PROTOCOL.md section 3.7). A failure is a [`Reject`] reason,
 //! counted in [`RejectCounters`]; a rejected message is never used. Replies go the same
 //! way: [`decode_spec`] (the plant's run spec, checked as a run: run id, configuration,
 //! timing), [`decode_control_reply`], and [`crate::view::decode_state`] (an agent's state).
@@ -29,11 +30,12 @@ pub const PROTOCOL_VERSION: u32 = 4;
 pub struct Timing {
     /// How long an agent waits for its neighbours' gossip in a round.
     pub gossip_deadline_ms: u64,
-    /// How long the plant waits for actions before a missing one reads 0.
+    /// How long the plant waits for an agent's action in barrier rounds before it counts
+    /// as missing (then held, see docs/PLANT-PROTOCOL.md section 8.4).
     pub action_deadline_ms: u64,
     /// Fixed control period; 0 = as fast as the barrier allows (training).
     pub period_ms: u64,
-    /// How long the plant waits for every agent to be alive before round 0.
+    /// How long the plant waits for every agent to be ready before round 0.
     pub start_timeout_ms: u64,
     /// Whether the deadlines above are waited out in full or adapt to each peer.
     #[serde(default)]
@@ -217,9 +219,10 @@ pub enum PlantMsg {
         round: u64,
         /// State `s_k`.
         s: f64,
-        /// Joint action `a_k` as applied (a missing agent's reads 0).
+        /// Joint action `a_k` as applied (a missing agent's is held for a few rounds,
+        /// then 0).
         actions: Vec<f64>,
-        /// Policy means `m_k` (0 for a missing agent).
+        /// Policy means `m_k` (held or 0 for a missing agent, as its action).
         means: Vec<f64>,
         /// Next state `s_{k+1}`.
         s_next: f64,
