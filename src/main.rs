@@ -36,6 +36,9 @@ enum Command {
     Router(router::RouterArgs),
     /// Simulate a run spec fault-free (the reference of the chaos suite); prints JSON.
     Sim(sim::SimArgs),
+    /// Print the run spec (JSON) `netmarl plant` serves for these flags: what a plant
+    /// written in another language serves (docs/PLANT-PROTOCOL.md).
+    Spec(sim::SpecOnlyArgs),
     /// Generate a run's credentials: a CA, a certificate, key and password per role, and
     /// each role's zenoh config (mutual TLS, user/password, default-deny ACL).
     Keys(keys::KeysArgs),
@@ -71,6 +74,7 @@ fn main() -> ExitCode {
         Command::Router(args) => router::router(args),
         Command::Healthcheck(args) => healthcheck::healthcheck(args),
         Command::Sim(args) => sim::sim(args),
+        Command::Spec(args) => sim::spec(args),
         Command::Keys(args) => keys::run(args),
     };
     match result {

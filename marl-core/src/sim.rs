@@ -297,6 +297,18 @@ impl NetworkedSim {
     pub fn agents(&self) -> &[Agent] {
         &self.agents
     }
+
+    /// What the last [`Self::step`] observed: the round's transition as the plant sent it
+    /// (state, joint action, means, next state) and every agent's private reward. Before
+    /// the first step: round 0 with no actions.
+    pub fn last_observation(&self) -> (&Observation, &[f64]) {
+        (&self.buffers.obs, &self.buffers.rewards)
+    }
+
+    /// The state the agents act in next (before the first step: the plant's `s_0`).
+    pub fn state(&self) -> f64 {
+        self.plant.state()
+    }
     /// The simulated network, to inject faults between rounds.
     pub fn network_mut(&mut self) -> &mut SimNetwork {
         &mut self.network
