@@ -8,6 +8,8 @@
 //!   `sim`, `healthcheck`) and the shutdown signal they share;
 //! - [`up`]: `netmarl up`, every role on loopback: the layout of ports and endpoints, the
 //!   checks made before anything starts, the embedded run and the process supervisor;
+//! - [`plant_check`]: `netmarl plant-check`, probe agents checking any plant against the
+//!   plant protocol (a sans-IO checker and its zenoh loop);
 //! - [`replicate`], [`bench`], [`bench_core`], [`keys`]: the other subcommands.
 //!
 //! The roles themselves live in `env-sim`, `agent-daemon` and `dashboard`; nothing here
@@ -20,6 +22,7 @@ pub mod args;
 pub mod bench;
 pub mod bench_core;
 pub mod keys;
+pub mod plant_check;
 pub mod replicate;
 pub mod roles;
 pub mod up;

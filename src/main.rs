@@ -10,7 +10,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 use netmarl::roles::{agent, dashboard, healthcheck, plant, router, sim};
-use netmarl::{bench, bench_core, keys, replicate, up};
+use netmarl::{bench, bench_core, keys, plant_check, replicate, up};
 
 /// Fully decentralized networked actor-critic (Zhang, Yang & Başar, CDC 2018).
 #[derive(Debug, Parser)]
@@ -39,6 +39,10 @@ enum Command {
     /// Print the run spec (JSON) `netmarl plant` serves for these flags: what a plant
     /// written in another language serves (docs/PLANT-PROTOCOL.md).
     Spec(sim::SpecOnlyArgs),
+    /// Check a plant against the plant protocol: probe agents take every agent id, answer
+    /// from a fixed script (with a missing, stale, future and malformed action) and check
+    /// every message; prints a pass/fail table, exits 1 on a failure.
+    PlantCheck(plant_check::PlantCheckArgs),
     /// Generate a run's credentials: a CA, a certificate, key and password per role, and
     /// each role's zenoh config (mutual TLS, user/password, default-deny ACL).
     Keys(keys::KeysArgs),
@@ -75,6 +79,7 @@ fn main() -> ExitCode {
         Command::Healthcheck(args) => healthcheck::healthcheck(args),
         Command::Sim(args) => sim::sim(args),
         Command::Spec(args) => sim::spec(args),
+        Command::PlantCheck(args) => plant_check::run(args),
         Command::Keys(args) => keys::run(args),
     };
     match result {
