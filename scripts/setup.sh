@@ -8,7 +8,8 @@
 #    chromium through chromium-driver with selenium, and parses /metrics with
 #    prometheus_client: Debian packages when missing and we are root (CI is), pip
 #    packages from tests/py/requirements.txt;
-#  - tests/py/zenoh_client.py reads a run's telemetry with eclipse-zenoh (PyPI).
+#  - tests/py/zenoh_client.py reads a run's telemetry with eclipse-zenoh (PyPI), and
+#    tests/py/python_plant.py runs examples/plant-python's plant on it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 command -v cargo >/dev/null || { echo "error: cargo not found: install the Rust toolchain (rustup)" >&2; exit 1; }
