@@ -8,6 +8,7 @@
 #    chromium through chromium-driver with selenium, and parses /metrics with
 #    prometheus_client: Debian packages when missing and we are root (CI is), pip
 #    packages from tests/py/requirements.txt;
+#  - deploy/prometheus/check.sh checks the alert rules with promtool (Debian's prometheus);
 #  - tests/py/zenoh_client.py reads a run's telemetry with eclipse-zenoh (PyPI), and
 #    tests/py/python_plant.py runs examples/plant-python's plant on it.
 set -euo pipefail
@@ -20,6 +21,7 @@ command -v iptables >/dev/null || missing+=(iptables)
 command -v ip >/dev/null || missing+=(iproute2)          # the chaos suite's namespace preflight
 command -v chromium >/dev/null || missing+=(chromium)
 command -v chromedriver >/dev/null || missing+=(chromium-driver)
+command -v promtool >/dev/null || missing+=(prometheus)     # deploy/prometheus/check.sh
 if [ ${#missing[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
     echo "setup: installing ${missing[*]} (Debian packages)"

@@ -1,0 +1,24 @@
+# Prometheus for a netmarl deployment: every role's /metrics, the recording and alert
+# rules of rules.yml (runbook: docs/OPERATIONS.md).
+#
+# The targets come from files (file_sd), one job per role, so the same configuration
+# serves any N and both compose layouts: deploy/prometheus/targets.py writes
+# targets/<job>.json from the running compose stack (each container's address on its
+# network, port 8080, with `role` and `agent` labels). Outside compose, write the same
+# files by hand: [{"targets": ["10.0.0.5:8080"], "labels": {"role": "agent", "agent": "0"}}].
+global:
+  scrape_interval: 5s
+  evaluation_interval: 5s
+
+rule_files:
+  - rules.yml
+
+scrape_configs:
+  - job_name: netmarl-plant
+    file_sd_configs: [{files: [targets/netmarl-plant.json], refresh_interval: 10s}]
+  - job_name: netmarl-agents
+    file_sd_configs: [{files: [targets/netmarl-agents.json], refresh_interval: 10s}]
+  - job_name: netmarl-dashboard
+    file_sd_configs: [{files: [targets/netmarl-dashboard.json], refresh_interval: 10s}]
+  - job_name: netmarl-routers
+    file_sd_configs: [{files: [targets/netmarl-routers.json], refresh_interval: 10s}]
