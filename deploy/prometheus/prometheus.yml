@@ -8,7 +8,11 @@
 # files by hand: [{"targets": ["10.0.0.5:8080"], "labels": {"role": "agent", "agent": "0"}}].
 global:
   scrape_interval: 5s
-  evaluation_interval: 5s
+  # Rules every 2 s and a 2 s scrape timeout: an agent killed is seen down within one
+  # scrape interval + 2 s, and its alert fires within its `for` + two scrape intervals
+  # (deploy/prometheus/live.py measures it). A /metrics page is a few kB on a LAN.
+  evaluation_interval: 2s
+  scrape_timeout: 2s
 
 rule_files:
   - rules.yml
