@@ -62,6 +62,8 @@ impl Send {
 const WITHHOLD: u64 = 10;
 const OUT_OF_WINDOW: u64 = 11;
 const MALFORMED: u64 = 12;
+/// The round the future action of [`OUT_OF_WINDOW`] names: probe 0 sends nothing else.
+const FUTURE_DUE: u64 = OUT_OF_WINDOW + 2;
 /// Rounds the script needs: the faults and a few normal rounds after them.
 pub const SCRIPT_ROUNDS: u64 = 16;
 /// Slack over a deadline before a round counts as closed late (scheduling, a busy host).
@@ -89,8 +91,10 @@ pub fn script(n: usize, j: u64, round: u64) -> Vec<Send> {
     match j {
         // Probe 0 stays silent: the plant must close the round at its deadline.
         WITHHOLD => out.extend((1..n).map(real)),
-        // Probe 0 first sends a stale and a future action, then its real one.
+        // Probe 0 sends its real action, then a stale and a future one (last, so a plant
+        // that ignores the round field and keeps the latest applies one of them).
         OUT_OF_WINDOW => {
+            out.extend((0..n).map(real));
             out.push(Send::Action {
                 agent: 0,
                 round: round.saturating_sub(1),
@@ -103,8 +107,10 @@ pub fn script(n: usize, j: u64, round: u64) -> Vec<Send> {
                 a: 0.888,
                 eta: 0.0,
             });
-            out.extend((0..n).map(real));
         }
+        // Probe 0 sends nothing for the round its future action named: a plant that kept
+        // that action for its round applies it here.
+        FUTURE_DUE => out.extend((1..n).map(real)),
         // Probe 1 sends only bad messages, one of them claiming to be probe 0 (after
         // probe 0's real action, so a plant that took it would apply it).
         MALFORMED => {
@@ -142,6 +148,11 @@ struct Answered {
     sent_at: Duration,
     /// The applied value each probe should see: its in-window action.
     expect: Vec<Option<(f64, f64)>>,
+}
+
+/// Bit-for-bit equal action and mean.
+fn same(a: (f64, f64), b: (f64, f64)) -> bool {
+    a.0.to_bits() == b.0.to_bits() && a.1.to_bits() == b.1.to_bits()
 }
 
 /// Failures of one check, kept to the first few.
@@ -189,6 +200,8 @@ pub struct Checker {
     withheld: Findings,
     window: Findings,
     malformed: Findings,
+    /// Actions sent in time for their round that the plant listed missing anyway.
+    closed_early: u64,
 }
 
 impl Checker {
@@ -216,6 +229,7 @@ impl Checker {
             withheld: Findings::default(),
             window: Findings::default(),
             malformed: Findings::default(),
+            closed_early: 0,
         }
     }
 
@@ -260,12 +274,22 @@ impl Checker {
                 ..
             } => {
                 self.first.get_or_insert("step");
-                let (want_round, want_s) = self.next?;
+                let Some((want_round, want_s)) = self.next else {
+                    // No Prompt seen (the plant ran before the probes): the chain starts here.
+                    self.next = Some((round + 1, *s_next));
+                    return Some(round + 1);
+                };
                 if *round != want_round {
                     self.order.fail(format!(
                         "Step of round {round} where round {want_round} was due"
                     ));
-                    return None;
+                    if *round < want_round {
+                        // A repeated or late old Step: the due one is still to come.
+                        return None;
+                    }
+                    // Rounds skipped (a Step lost, or a plant that jumps): go on from here.
+                    self.next = Some((round + 1, *s_next));
+                    return Some(round + 1);
                 }
                 self.order.ok();
                 if s.to_bits() == want_s.to_bits() {
@@ -320,30 +344,13 @@ impl Checker {
         means: &[f64],
         missing: &[usize],
     ) {
-        let want_missing: Vec<usize> = (0..self.n).filter(|&i| ans.expect[i].is_none()).collect();
-        if missing != want_missing.as_slice() {
-            let f = match ans.j {
-                WITHHOLD => &mut self.withheld,
-                MALFORMED => &mut self.malformed,
-                _ => &mut self.joint,
-            };
-            f.fail(format!(
-                "round {round}: missing {missing:?}, the probes left out {want_missing:?}"
-            ));
-        }
         for i in 0..self.n {
             let applied = (actions[i], means[i]);
-            match ans.expect[i] {
-                Some(want) => {
-                    let same = applied.0.to_bits() == want.0.to_bits()
-                        && applied.1.to_bits() == want.1.to_bits();
-                    let f = match ans.j {
-                        OUT_OF_WINDOW if i == 0 => &mut self.window,
-                        j if j == OUT_OF_WINDOW + 2 && i == 0 => &mut self.window,
-                        MALFORMED if i == 0 => &mut self.malformed,
-                        _ => &mut self.joint,
-                    };
-                    if same {
+            let listed = missing.contains(&i);
+            match (ans.expect[i], listed) {
+                (Some(want), false) => {
+                    let f = self.findings_for(ans.j, i);
+                    if same(applied, want) {
                         f.ok();
                     } else {
                         f.fail(format!(
@@ -351,7 +358,17 @@ impl Checker {
                         ));
                     }
                 }
-                None => self.check_missing(round, i, applied, ans),
+                // Sent, but the round closed before it arrived (the plant's wait for the
+                // agent, or its clock, was shorter than the probe's answer): conformant if
+                // the plant applied what it applies to a missing action.
+                (Some(_), true) => {
+                    self.closed_early += 1;
+                    self.check_missing(round, i, applied, ans);
+                }
+                (None, true) => self.check_missing(round, i, applied, ans),
+                (None, false) => self.findings_for(ans.j, i).fail(format!(
+                    "round {round}: agent {i} sent nothing valid, yet it is not listed missing (applied {applied:?})"
+                )),
             }
         }
         if ans.j == WITHHOLD {
@@ -367,6 +384,16 @@ impl Checker {
         }
     }
 
+    /// Where what happened to agent `i`'s action in script round `j` is counted.
+    fn findings_for(&mut self, j: u64, i: usize) -> &mut Findings {
+        match j {
+            WITHHOLD => &mut self.withheld,
+            OUT_OF_WINDOW | FUTURE_DUE if i == 0 => &mut self.window,
+            MALFORMED if i <= 1 => &mut self.malformed,
+            _ => &mut self.joint,
+        }
+    }
+
     /// A probe that sent nothing in-window: the plant may hold its last applied action
     /// (the previous round's) or apply 0; anything else came from a bad message.
     fn check_missing(&mut self, round: u64, i: usize, applied: (f64, f64), ans: &Answered) {
@@ -375,12 +402,8 @@ impl Checker {
             .and_then(|r| self.answered.get(&r))
             .and_then(|prev| prev.expect[i]);
         let zero = applied == (0.0, 0.0);
-        let is_held = held.is_some_and(|h| h.0.to_bits() == applied.0.to_bits());
-        let f = if ans.j == MALFORMED {
-            &mut self.malformed
-        } else {
-            &mut self.withheld
-        };
+        let is_held = held.is_some_and(|h| same(applied, h));
+        let f = self.findings_for(ans.j, i);
         if zero || is_held {
             f.ok();
         } else {
@@ -463,11 +486,11 @@ impl Checker {
             &self.continuity,
             "Steps whose s is the previous message's state",
         ));
-        out.push(verdict(
-            "joint action",
-            &self.joint,
-            "actions applied as sent, nothing listed missing",
-        ));
+        let joint = format!(
+            "actions applied as sent ({} sent in time but closed out: held or 0 applied, listed missing)",
+            self.closed_early
+        );
+        out.push(verdict("joint action", &self.joint, &joint));
         out.push(self.reward_verdict());
         out.push(if self.secure {
             verdict(
@@ -491,7 +514,7 @@ impl Checker {
         out.push(verdict(
             "out-of-window actions",
             &self.window,
-            "applied actions with a stale and a future one sent first: neither applied",
+            "a stale and a future action sent after the real one: neither applied, nor the future one in its round",
         ));
         out.push(verdict(
             "malformed actions",

@@ -3,8 +3,8 @@
 //! plant protocol (docs/PLANT-PROTOCOL.md), and how it treats a missing, an
 //! out-of-window and a malformed action. Prints a pass/fail table; exits 1 on a failure.
 //!
-//! The probes are N fake agents on one zenoh session: they fetch and validate the run
-//! spec, declare every agent's liveliness and readiness tokens (so the plant starts),
+//! The probes are N fake agents on one zenoh session (one each, with agent i's
+//! credentials, under `--keys`): they fetch and validate the run spec, declare every agent's liveliness and readiness tokens (so the plant starts),
 //! then answer each Prompt and Step with actions from a fixed script
 //! ([`check::script`]). What the plant sends is decoded with the agents' own decoders and
 //! fed to [`check::Checker`]. Check a plant that no real agent is driving: the probes take
@@ -205,9 +205,13 @@ async fn probe(sessions: &[zenoh::Session], keys: &Keys, spec: &RunSpec) -> Resu
     let first_wait = Duration::from_millis(t.start_timeout_ms) + Duration::from_secs(10);
     let round_wait =
         Duration::from_millis(t.action_deadline_ms.max(t.period_ms)) * 3 + Duration::from_secs(5);
+    // However the plant behaves (Steps lost, out of order, or never in order again), the
+    // check ends: by this deadline, or when the plant falls silent for `round_wait`.
+    let give_up = tokio::time::Instant::now() + first_wait + round_wait * SCRIPT_ROUNDS as u32;
     let mut wait = first_wait;
     while checker.steps() < SCRIPT_ROUNDS as usize {
-        let Ok(Some(ev)) = tokio::time::timeout(wait, rx.recv()).await else {
+        let until = (tokio::time::Instant::now() + wait).min(give_up);
+        let Ok(Some(ev)) = tokio::time::timeout_at(until, rx.recv()).await else {
             break;
         };
         wait = round_wait;

@@ -22,10 +22,12 @@ enum Fault {
     RepeatStep,
     /// Agent 0's reward goes out on agent 1's key.
     RewardToWrongKey,
-    /// Applies the first action an agent sends in a round, whatever round it names.
+    /// Keeps the latest action of an agent, whatever round it names.
     IgnoresWindow,
     /// Takes the agent named in the payload, whatever the key.
     TrustsPayloadSender,
+    /// Closes round 10 (script round 3) before agent 1's action arrives (a short wait).
+    ClosesEarly,
 }
 
 /// What the fake plant takes from the probes' messages of round `r`.
@@ -38,12 +40,8 @@ fn received(n: usize, r: u64, sends: &[Send], fault: Fault) -> Vec<Option<(f64, 
                 round: mr,
                 a,
                 eta,
-            } => {
-                if fault == Fault::IgnoresWindow {
-                    got[agent].get_or_insert((a, eta));
-                } else if mr == r {
-                    got[agent] = Some((a, eta));
-                }
+            } if mr == r || fault == Fault::IgnoresWindow => {
+                got[agent] = Some((a, eta));
             }
             Send::WrongSender {
                 claims, round: mr, ..
@@ -79,7 +77,10 @@ fn drive(n: usize, fault: Fault) -> Vec<Verdict> {
         assert_eq!(r, round);
         let sends = script(n, c.answered(), r);
         c.sent(r, clock, &sends);
-        let got = received(n, r, &sends, fault);
+        let mut got = received(n, r, &sends, fault);
+        if fault == Fault::ClosesEarly && round == 10 {
+            got[1] = None;
+        }
         let missing: Vec<usize> = (0..n).filter(|&i| got[i].is_none()).collect();
         for i in 0..n {
             if let Some(x) = got[i] {
@@ -138,6 +139,76 @@ fn a_plant_that_follows_the_protocol_passes_every_check() {
 }
 
 #[test]
+fn a_round_closed_before_an_action_arrived_is_conformant_and_counted() {
+    let v = drive(4, Fault::ClosesEarly);
+    assert_eq!(failed(&v), Vec::<&str>::new(), "{v:#?}");
+    let joint = v.iter().find(|v| v.check == "joint action").unwrap();
+    assert!(
+        joint.detail.contains("(1 sent in time but closed out"),
+        "{}",
+        joint.detail
+    );
+}
+
+#[test]
+fn a_lost_step_fails_the_order_and_the_probes_go_on_from_the_next() {
+    let mut c = Checker::new(&spec(2));
+    let step = |round, s: f64| PlantMsg::Step {
+        v: PROTOCOL_VERSION,
+        round,
+        s,
+        actions: vec![0.0, 0.0],
+        means: vec![0.0, 0.0],
+        s_next: s + 1.0,
+        missing: vec![0, 1],
+    };
+    let t = Duration::ZERO;
+    assert_eq!(
+        c.plant(
+            t,
+            &PlantMsg::Prompt {
+                v: PROTOCOL_VERSION,
+                round: 0,
+                s: 0.0
+            }
+        ),
+        Some(0)
+    );
+    assert_eq!(c.plant(t, &step(0, 0.0)), Some(1));
+    // Step 1 is lost: Step 2 arrives, counted out of order, and round 3 is answered.
+    assert_eq!(c.plant(t, &step(2, 2.0)), Some(3));
+    // A repeated old Step is not answered: the due one is still to come.
+    assert_eq!(c.plant(t, &step(2, 2.0)), None);
+    assert_eq!(c.plant(t, &step(3, 3.0)), Some(4));
+    let v = c.verdicts();
+    let order = v.iter().find(|v| v.check == "round order").unwrap();
+    assert!(
+        !order.pass
+            && order
+                .detail
+                .contains("Step of round 2 where round 1 was due"),
+        "{order:?}"
+    );
+}
+
+#[test]
+fn a_plant_that_ran_before_the_probes_fails_the_prompt_check_and_is_followed() {
+    let mut c = Checker::new(&spec(2));
+    let step = PlantMsg::Step {
+        v: PROTOCOL_VERSION,
+        round: 40,
+        s: 0.5,
+        actions: vec![0.0, 0.0],
+        means: vec![0.0, 0.0],
+        s_next: 0.25,
+        missing: vec![0, 1],
+    };
+    assert_eq!(c.plant(Duration::ZERO, &step), Some(41));
+    let v = c.verdicts();
+    assert!(!v[0].pass && v[0].detail.contains("a Step"), "{:?}", v[0]);
+}
+
+#[test]
 fn each_fault_fails_its_own_check_with_a_clear_message() {
     let cases = [
         (
@@ -153,7 +224,7 @@ fn each_fault_fails_its_own_check_with_a_clear_message() {
         (
             Fault::IgnoresWindow,
             "out-of-window actions",
-            "agent 0's action applied as (0.777",
+            "agent 0's action applied as (0.888",
         ),
         (
             Fault::TrustsPayloadSender,
@@ -192,6 +263,7 @@ fn the_script_exercises_each_fault_once_and_keeps_actions_distinct() {
     assert_eq!(reals(WITHHOLD as usize), n - 1);
     assert_eq!(reals(MALFORMED as usize), n - 1);
     assert_eq!(sends[OUT_OF_WINDOW as usize].len(), n + 2);
+    assert_eq!(reals(FUTURE_DUE as usize), n - 1);
     // Held, zero and fresh values differ, so the checker can tell which was applied.
     assert_ne!(probe_action(0, 10).0, probe_action(0, 11).0);
     assert_ne!(probe_action(0, 10).0, probe_action(1, 10).0);
