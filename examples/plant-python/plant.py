@@ -144,7 +144,13 @@ class ReplayPlant:
         return row["rewards"], self.s
 
     def save(self):
-        return None
+        return None  # a replay starts over: --state-file is not used
+
+    def load(self, saved):
+        raise RuntimeError("a replay does not resume: run it without --state-file")
+
+    def j_zero(self, sigma):
+        raise RuntimeError("--j0 is the paper's plant's; a replay has no dynamics of its own")
 
 
 def struct_bits(x):
@@ -259,17 +265,17 @@ class Plant:
             self.count(e.reason)
             return
         with self.lock:
-            if msg.round < self.round:
-                self.count("stale")
-            elif msg.round > self.round:
-                self.count("future")
-            else:
+            late = "stale" if msg.round < self.round else "future" if msg.round > self.round else None
+            if late is None:
                 self.actions[i] = msg
                 self.lock.notify_all()
+        if late:
+            self.count(late)
 
     def count(self, reason):
-        n = self.rejected.get(reason, 0) + 1
-        self.rejected[reason] = n
+        with self.lock:  # zenoh callbacks run on several threads
+            n = self.rejected.get(reason, 0) + 1
+            self.rejected[reason] = n
         if n & (n - 1) == 0:  # powers of two: a flood does not flood the log
             log(f"rejected {n} action(s) so far: {reason}")
 
@@ -282,6 +288,8 @@ class Plant:
                 if left <= 0:
                     break
                 self.lock.wait(min(left, 0.2))
+            # Nothing heard so far answers the Prompt about to go out.
+            self.actions = {}
             log(f"starting: {len(self.ready)}/{self.n} agents ready, round {self.round}")
 
     def collect(self, close_at):
@@ -304,19 +312,22 @@ class Plant:
         for i in range(self.n):
             m = got.get(i)
             if m is not None:
+                # An action that arrived is applied, whatever the liveliness view says.
                 self.held[i], self.missed[i] = (m.a, m.eta), 0
                 heard, intended = heard + m.heard, intended + m.degree
             else:
                 missing.append(i)
                 self.missed[i] += 1
-            if i not in alive or self.missed[i] > HOLD_ROUNDS:
-                self.held[i] = (0.0, 0.0)
+                if i not in alive or self.missed[i] > HOLD_ROUNDS:
+                    self.held[i] = (0.0, 0.0)
             actions[i], means[i] = self.held[i]
         self.edges = (heard, intended)
         return actions, means, missing, alive
 
     def run_rounds(self):
         self.wait_for_agents()
+        if self.stop.is_set():
+            return
         self.pub_prompt.put(wire.encode_prompt(self.round, self.physics.state()))
         limit = self.args.rounds
         tick = last_log = time.monotonic()
@@ -464,6 +475,8 @@ def main():
     if spec.get("v") != wire.PROTOCOL_VERSION:
         sys.exit(f"error: spec version {spec.get('v')}, this plant speaks {wire.PROTOCOL_VERSION}")
     if args.j0:
+        if args.replay:
+            sys.exit("error: --j0 is the paper's plant's; a replay has no dynamics of its own")
         print(json.dumps({"n": physics.n, "j_zero": physics.j_zero(spec["config"]["sigma"])}))
         return
     if not args.listen and not args.connect:

@@ -46,8 +46,9 @@ sys.path.insert(0, os.path.dirname(PLANT))
 import plant as pyplant  # noqa: E402  (the example, imported for its default spec)
 
 
-def free_port():
-    with socket.socket() as s:
+def free_port(kind=socket.SOCK_STREAM):
+    """A port free on 127.0.0.1 (UDP for QUIC endpoints), to hand to a process."""
+    with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
@@ -62,6 +63,14 @@ class Run:
     def __init__(self, bin_, tmp, run, n, plant_args):
         os.makedirs(tmp, exist_ok=True)
         self.tmp, self.procs, self.http = tmp, [], []
+        try:
+            self.start(bin_, run, n, plant_args)
+        except BaseException:
+            self.stop()
+            raise
+
+    def start(self, bin_, run, n, plant_args):
+        tmp = self.tmp
         ep = f"tcp/127.0.0.1:{free_port()}"
         self.plant = subprocess.Popen([sys.executable, PLANT, *plant_args, "--listen", ep],
                                       stdout=subprocess.PIPE, stderr=open(f"{tmp}/plant.log", "w"),
@@ -86,16 +95,20 @@ class Run:
         return json.loads(out.strip().splitlines()[-1])
 
     def agent_state(self, i, want, timeout=60):
+        """Agent i's state once `want` holds and two reads 0.3 s apart agree (an agent
+        reports its round before the round's last mix is done)."""
         deadline = time.time() + timeout
-        last = None
+        last = prev = None
         while time.time() < deadline:
             try:
                 last = json.load(urllib.request.urlopen(f"{self.http[i]}/state", timeout=2))
-                if want(last):
+                key = [last.get(f) for f in ("round", "steps", "theta", "w", "mu")]
+                if want(last) and prev == key:
                     return last
+                prev = key if want(last) else None
             except OSError:
                 pass
-            time.sleep(0.2)
+            time.sleep(0.3)
         sys.exit(f"FAIL: agent {i} never reached the expected state: last {str(last)[:300]}; logs in {self.tmp}")
 
     def stop(self):
@@ -234,7 +247,7 @@ def plant_check(a, plant_cmd, run, tmp, name, scheme="tcp", check_args=()):
     """Starts a plant (`plant_cmd` + --listen EP) and runs `netmarl plant-check` on it:
     (exit code, the check's output)."""
     os.makedirs(tmp, exist_ok=True)
-    ep = f"{scheme}/127.0.0.1:{free_port()}"
+    ep = f"{scheme}/127.0.0.1:{free_port(socket.SOCK_DGRAM if scheme == 'quic' else socket.SOCK_STREAM)}"
     p = subprocess.Popen([*plant_cmd, "--listen", ep], stdout=subprocess.DEVNULL,
                          stderr=open(f"{tmp}/{name}.log", "w"), start_new_session=True)
     try:
