@@ -7,8 +7,9 @@ configuration and rules, the targets written from `docker inspect` of the compos
 project (each container's address on its network and the port of its `--http`, labels
 `role` and `agent`); waits until every target is up and every agent's series are in; shows that
 with PromQL; then SIGKILLs one agent's container (restart policy off for the kill) and
-measures the time until the alert is firing, which must be within its `for` window plus
-two scrape intervals. The agent is started again at the end.
+measures the time from the kill until the alert is firing, which must be within its `for`
+window plus two scrape intervals (by the intervals, at most one scrape interval + the 2 s
+scrape timeout + one 1 s rule evaluation + `for` = 38 s). The agent is started again at the end.
 
 Usage: deploy/prometheus/live.py [--project netmarl] [--n 8] [--agent 3] [--json FILE]
 """
@@ -26,7 +27,16 @@ import urllib.parse
 import urllib.request
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-PORT = 19090
+
+
+def free_port():
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+PORT = free_port()
 # From prometheus.yml and rules.yml (checked below against the files).
 SCRAPE_S, FOR_S = 5.0, 30.0
 
@@ -94,7 +104,7 @@ def wait_until(what, timeout, probe):
                 return last
         except (OSError, RuntimeError) as e:
             last = e
-        time.sleep(0.5)
+        time.sleep(0.2)
     sys.exit(f"FAIL: {what} within {timeout} s (last: {last})")
 
 
@@ -111,7 +121,8 @@ def main():
         conf = f.read()
     with open(f"{HERE}/rules.yml") as f:
         rules = f.read()
-    assert f"scrape_interval: {int(SCRAPE_S)}s" in conf and f"for: {int(FOR_S)}s" in rules, \
+    down_rule = rules[rules.index("alert: NetmarlAgentDown"):].split("- alert:")[0]
+    assert f"scrape_interval: {int(SCRAPE_S)}s" in conf and f"for: {int(FOR_S)}s" in down_rule, \
         "live.py's SCRAPE_S / FOR_S no longer match prometheus.yml / rules.yml"
     services = containers(a.project)
     agents = sorted(s for s in services if s.startswith("agent-"))
@@ -146,8 +157,8 @@ def main():
         if scalar('count(ALERTS{alertstate="firing"})') != 0:
             sys.exit(f"FAIL: alerts firing before the kill: {query('ALERTS')}")
         sh("docker", "update", "--restart", "no", cid)
-        t0 = time.time()
         sh("docker", "kill", cid)
+        t0 = time.time()
         firing = f'ALERTS{{alertname="NetmarlAgentDown",alertstate="firing",agent="{a.agent}"}}'
         wait_until(f"NetmarlAgentDown firing for {victim}", FOR_S + 60, lambda: query(firing))
         took = time.time() - t0
@@ -160,10 +171,13 @@ def main():
         print(f"ok: {victim} killed: NetmarlAgentDown firing for agent {a.agent} only after {took:.1f} s "
               f"(bound: its for {FOR_S:.0f} s + 2 scrape intervals = {bound:.0f} s)")
     finally:
-        os.killpg(server.pid, signal.SIGTERM)
-        server.wait(timeout=30)
         subprocess.run(["docker", "start", cid], capture_output=True)
         subprocess.run(["docker", "update", "--restart", "unless-stopped", cid], capture_output=True)
+        os.killpg(server.pid, signal.SIGTERM)
+        try:
+            server.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(server.pid, signal.SIGKILL)
     if a.json:
         with open(a.json, "w") as f:
             json.dump(report, f, indent=1)

@@ -2,16 +2,16 @@
 # rules of rules.yml (runbook: docs/OPERATIONS.md).
 #
 # The targets come from files (file_sd), one job per role, so the same configuration
-# serves any N and both compose layouts: deploy/prometheus/targets.py writes
-# targets/<job>.json from the running compose stack (each container's address on its
-# network, port 8080, with `role` and `agent` labels). Outside compose, write the same
-# files by hand: [{"targets": ["10.0.0.5:8080"], "labels": {"role": "agent", "agent": "0"}}].
+# serves any N and any layout: deploy/prometheus/live.py writes targets/<job>.json from a
+# running compose stack (each container's address on its network and the port of its
+# --http, with `role` and `agent` labels). Elsewhere, write the same files by hand:
+# [{"targets": ["10.0.0.5:8080"], "labels": {"role": "agent", "agent": "0"}}].
 global:
   scrape_interval: 5s
-  # Rules every 2 s and a 2 s scrape timeout: an agent killed is seen down within one
+  # Rules every second and a 2 s scrape timeout: an agent killed is seen down within one
   # scrape interval + 2 s, and its alert fires within its `for` + two scrape intervals
   # (deploy/prometheus/live.py measures it). A /metrics page is a few kB on a LAN.
-  evaluation_interval: 2s
+  evaluation_interval: 1s
   scrape_timeout: 2s
 
 rule_files:

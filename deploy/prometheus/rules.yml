@@ -8,15 +8,21 @@
 groups:
   - name: netmarl-recording
     rules:
-      # Agents whose /metrics answers.
+      # Agents whose /metrics answers (0 when none does).
       - record: netmarl:agents_up:count
-        expr: count(up{job="netmarl-agents"} == 1)
+        expr: count(up{job="netmarl-agents"} == 1) or vector(0)
       # Actions missing when their round closed, per second.
       - record: netmarl:missing_actions:rate1m
         expr: rate(netmarl_plant_missing_actions_total{job="netmarl-plant"}[1m])
-      # The run's consensus disagreement (RMS distance of the critics to their mean).
+      # The run's consensus disagreement (RMS distance of the critics to their mean); the
+      # NaN a dashboard exports before its first poll is left out (`>= 0`), so that it
+      # cannot poison the plateau the drift alert compares with.
       - record: netmarl:disagreement
-        expr: max(netmarl_run_disagreement{job="netmarl-dashboard"})
+        expr: max(netmarl_run_disagreement{job="netmarl-dashboard"} >= 0)
+      # Rounds the plant applies per second, from its own counter (a stalled plant reads 0
+      # here, where the dashboard's rounds/s gauge would keep its last value).
+      - record: netmarl:rounds:rate1m
+        expr: rate(netmarl_plant_rounds_total{job="netmarl-plant"}[1m])
       # Messages rejected by each process, per second (agents by any reason, the plant).
       - record: netmarl:rejected:rate5m
         expr: >
@@ -32,6 +38,14 @@ groups:
         annotations:
           summary: "agent {{ $labels.agent }} ({{ $labels.instance }}) does not answer its /metrics"
           runbook: docs/OPERATIONS.md#netmarlagentdown
+
+      - alert: NetmarlRoleDown
+        expr: up{job=~"netmarl-plant|netmarl-dashboard|netmarl-routers"} == 0
+        for: 30s
+        labels: {severity: page}
+        annotations:
+          summary: "{{ $labels.job }} {{ $labels.instance }} does not answer its /metrics"
+          runbook: docs/OPERATIONS.md#netmarlroledown
 
       - alert: NetmarlMissingActionsRising
         expr: netmarl:missing_actions:rate1m > 1
@@ -52,31 +66,37 @@ groups:
           summary: "consensus disagreement {{ $value | printf \"%.3g\" }}, over 3x its recent plateau"
           runbook: docs/OPERATIONS.md#netmarlconsensusdrift
 
-      # Under a quarter of the half hour before, while not paused.
+      # Under a quarter of the half hour before, unless the run is paused.
       - alert: NetmarlRoundsCollapsed
         expr: >
-          netmarl_run_rounds_per_second{job="netmarl-dashboard"}
-            < 0.25 * avg_over_time(netmarl_run_rounds_per_second{job="netmarl-dashboard"}[30m] offset 5m)
-          and on (instance) netmarl_run_paused{job="netmarl-dashboard"} == 0
+          netmarl:rounds:rate1m < 0.25 * avg_over_time(netmarl:rounds:rate1m[30m] offset 5m)
+          unless on () max(netmarl_run_paused{job="netmarl-dashboard"}) == 1
         for: 2m
         labels: {severity: page}
         annotations:
-          summary: "the run is at {{ $value | printf \"%.1f\" }} rounds/s, under a quarter of its pace"
+          summary: "the plant applies {{ $value | printf \"%.1f\" }} rounds/s, under a quarter of its pace"
           runbook: docs/OPERATIONS.md#netmarlroundscollapsed
 
       # Rounds go on but no checkpoint reached the disk for 10 minutes (a kill -9 would
-      # lose all of them). 10 minutes covers a checkpoint every 100 rounds down to a
-      # 6 s round period.
+      # lose all of them), or over 1,000 rounds ran and none ever did. 10 minutes covers a
+      # checkpoint every 100 rounds down to a 6 s round period. `offset 10m`: the series
+      # existed 10 minutes ago, so a fresh start (or a fresh Prometheus) does not fire.
       - alert: NetmarlCheckpointStale
         expr: >
           (changes(netmarl_plant_checkpoint_on_disk_round{job="netmarl-plant"}[10m]) == 0
+            and on (instance) (netmarl_plant_checkpoint_on_disk_round{job="netmarl-plant"} offset 10m)
             and on (instance) delta(netmarl_plant_round{job="netmarl-plant"}[10m]) > 0)
           or (changes(netmarl_agent_checkpoint_on_disk_round{job="netmarl-agents"}[10m]) == 0
+            and on (instance) (netmarl_agent_checkpoint_on_disk_round{job="netmarl-agents"} offset 10m)
             and on (instance) rate(netmarl_agent_rounds_total{job="netmarl-agents"}[10m]) > 0)
+          or (netmarl_plant_round{job="netmarl-plant"} > 1000
+            unless on (instance) netmarl_plant_checkpoint_on_disk_round{job="netmarl-plant"})
+          or (netmarl_agent_rounds_total{job="netmarl-agents"} > 1000
+            unless on (instance) netmarl_agent_checkpoint_on_disk_round{job="netmarl-agents"})
         for: 1m
         labels: {severity: warn}
         annotations:
-          summary: "{{ $labels.job }} {{ $labels.instance }}: no checkpoint on disk for 10 minutes while rounds go on"
+          summary: "{{ $labels.job }} {{ $labels.instance }}: rounds go on, no new checkpoint on disk"
           runbook: docs/OPERATIONS.md#netmarlcheckpointstale
 
       - alert: NetmarlRejectionsRising

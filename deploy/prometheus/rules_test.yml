@@ -54,11 +54,12 @@ tests:
         alertname: NetmarlMissingActionsRising
         exp_alerts: []
 
-  # NetmarlConsensusDrift: a plateau at 0.002 for 40 minutes, then 0.05.
+  # NetmarlConsensusDrift: a plateau at 0.002 for 40 minutes (after the NaN a dashboard
+  # exports before its first poll), then 0.05.
   - interval: 1m
     input_series:
       - series: 'netmarl_run_disagreement{job="netmarl-dashboard",instance="dashboard:8080"}'
-        values: '0.002x40 0.05x20'
+        values: 'NaN 0.002x39 0.05x20'
     alert_rule_test:
       - eval_time: 43m
         alertname: NetmarlConsensusDrift
@@ -80,32 +81,51 @@ tests:
         alertname: NetmarlConsensusDrift
         exp_alerts: []
 
-  # NetmarlRoundsCollapsed: 100 rounds/s for 40 minutes, then 5.
-  - interval: 1m
+  # NetmarlRoundsCollapsed: the plant applies 100 rounds/s for 40 minutes, then 5.
+  - interval: 15s
     input_series:
-      - series: 'netmarl_run_rounds_per_second{job="netmarl-dashboard",instance="dashboard:8080"}'
-        values: '100x40 5x10'
+      - series: 'netmarl_plant_rounds_total{job="netmarl-plant",instance="plant:8080"}'
+        values: '0+1500x160 240075+75x40'
       - series: 'netmarl_run_paused{job="netmarl-dashboard",instance="dashboard:8080"}'
-        values: '0x50'
+        values: '0x200'
     alert_rule_test:
-      - eval_time: 45m
-        alertname: NetmarlRoundsCollapsed
-        exp_alerts:
-          - exp_labels: {severity: page, job: netmarl-dashboard, instance: "dashboard:8080"}
-            exp_annotations:
-              summary: "the run is at 5.0 rounds/s, under a quarter of its pace"
-              runbook: docs/OPERATIONS.md#netmarlroundscollapsed
-  # ... and the same slowdown while paused: no alert.
-  - interval: 1m
-    input_series:
-      - series: 'netmarl_run_rounds_per_second{job="netmarl-dashboard",instance="dashboard:8080"}'
-        values: '100x40 5x10'
-      - series: 'netmarl_run_paused{job="netmarl-dashboard",instance="dashboard:8080"}'
-        values: '0x40 1x10'
-    alert_rule_test:
-      - eval_time: 45m
+      - eval_time: 40m
         alertname: NetmarlRoundsCollapsed
         exp_alerts: []
+      - eval_time: 46m
+        alertname: NetmarlRoundsCollapsed
+        exp_alerts:
+          - exp_labels: {severity: page, job: netmarl-plant, instance: "plant:8080"}
+            exp_annotations:
+              summary: "the plant applies 5.0 rounds/s, under a quarter of its pace"
+              runbook: docs/OPERATIONS.md#netmarlroundscollapsed
+  # ... and the same slowdown while paused: no alert.
+  - interval: 15s
+    input_series:
+      - series: 'netmarl_plant_rounds_total{job="netmarl-plant",instance="plant:8080"}'
+        values: '0+1500x160 240075+75x40'
+      - series: 'netmarl_run_paused{job="netmarl-dashboard",instance="dashboard:8080"}'
+        values: '0x160 1x40'
+    alert_rule_test:
+      - eval_time: 46m
+        alertname: NetmarlRoundsCollapsed
+        exp_alerts: []
+
+  # NetmarlRoleDown: the plant stops answering at 45 s.
+  - interval: 15s
+    input_series:
+      - series: 'up{job="netmarl-plant",instance="plant:8080"}'
+        values: '1 1 1 0 0 0 0 0 0'
+      - series: 'up{job="netmarl-dashboard",instance="dashboard:8080"}'
+        values: '1 1 1 1 1 1 1 1 1'
+    alert_rule_test:
+      - eval_time: 1m45s
+        alertname: NetmarlRoleDown
+        exp_alerts:
+          - exp_labels: {severity: page, job: netmarl-plant, instance: "plant:8080"}
+            exp_annotations:
+              summary: "netmarl-plant plant:8080 does not answer its /metrics"
+              runbook: docs/OPERATIONS.md#netmarlroledown
 
   # NetmarlCheckpointStale: the plant's rounds go on, its checkpoint on disk stops at 500
   # after 5 minutes (fires 10 + 1 minutes later); an agent that keeps checkpointing is fine.
@@ -128,7 +148,7 @@ tests:
         exp_alerts:
           - exp_labels: {severity: warn, job: netmarl-plant, instance: "plant:8080"}
             exp_annotations:
-              summary: "netmarl-plant plant:8080: no checkpoint on disk for 10 minutes while rounds go on"
+              summary: "netmarl-plant plant:8080: rounds go on, no new checkpoint on disk"
               runbook: docs/OPERATIONS.md#netmarlcheckpointstale
   # ... and an agent whose checkpoint stalls while it keeps acting.
   - interval: 1m
@@ -143,7 +163,24 @@ tests:
         exp_alerts:
           - exp_labels: {severity: warn, job: netmarl-agents, instance: "agent-3:8080", agent: "3"}
             exp_annotations:
-              summary: "netmarl-agents agent-3:8080: no checkpoint on disk for 10 minutes while rounds go on"
+              summary: "netmarl-agents agent-3:8080: rounds go on, no new checkpoint on disk"
+              runbook: docs/OPERATIONS.md#netmarlcheckpointstale
+
+  # ... and a plant that never got a checkpoint to disk while it ran past 1,000 rounds.
+  - interval: 1m
+    input_series:
+      - series: 'netmarl_plant_round{job="netmarl-plant",instance="plant:8080"}'
+        values: '0+100x30'
+    alert_rule_test:
+      - eval_time: 9m
+        alertname: NetmarlCheckpointStale
+        exp_alerts: []
+      - eval_time: 13m
+        alertname: NetmarlCheckpointStale
+        exp_alerts:
+          - exp_labels: {severity: warn, job: netmarl-plant, instance: "plant:8080"}
+            exp_annotations:
+              summary: "netmarl-plant plant:8080: rounds go on, no new checkpoint on disk"
               runbook: docs/OPERATIONS.md#netmarlcheckpointstale
 
   # NetmarlRejectionsRising: agent 1 rejects one stale message per second; agent 2 one a minute.
