@@ -138,7 +138,7 @@ class ReplayPlant:
         row = self.rows[round_]
         if row["round"] != round_ or row["s"] != self.s:
             raise RuntimeError(f"trace out of step at round {round_}")
-        if [struct_bits(a) for a in actions] != [struct_bits(a) for a in row["actions"]]:
+        if [wire.f64(a) for a in actions] != [wire.f64(a) for a in row["actions"]]:
             self.mismatches.append(round_)
         self.s = row["s_next"]
         return row["rewards"], self.s
@@ -151,10 +151,6 @@ class ReplayPlant:
 
     def j_zero(self, sigma):
         raise RuntimeError("--j0 is the paper's plant's; a replay has no dynamics of its own")
-
-
-def struct_bits(x):
-    return wire.f64(x)
 
 
 class Plant:
