@@ -48,6 +48,43 @@ pub struct NetArgs {
     lossy_lane: Lane,
 }
 
+/// Who may read a role's HTTP (`/state`, `/metrics`; the dashboard's page and API):
+/// shared by every role that serves HTTP.
+#[derive(Debug, Clone, Args)]
+pub struct HttpAuthArgs {
+    /// File holding the hex SHA-256 of the bearer token that HTTP reads require
+    /// (`/healthz` stays open). Default: when --zenoh-config is a role config of a
+    /// `netmarl keys` set, that set's http.sha256, so a secure role never serves its state
+    /// openly; otherwise none.
+    #[arg(long, env = "NETMARL_HTTP_AUTH")]
+    http_auth: Option<PathBuf>,
+}
+
+impl HttpAuthArgs {
+    /// The reader guard these flags (and `net`'s --zenoh-config) ask for.
+    pub fn reader(&self, net: &NetArgs) -> Result<Option<runtime::http::ReaderAuth>> {
+        let digest = match (&self.http_auth, &net.zenoh_config) {
+            (Some(file), _) => {
+                let text = std::fs::read_to_string(file)
+                    .with_context(|| format!("cannot read --http-auth {}", file.display()))?;
+                Some(parse_digest_file(file, &text)?)
+            }
+            (None, Some(config)) => protocol::secure::http_digest_for(config)?,
+            (None, None) => None,
+        };
+        Ok(digest.map(runtime::http::ReaderAuth::new))
+    }
+}
+
+fn parse_digest_file(file: &std::path::Path, text: &str) -> Result<[u8; 32]> {
+    protocol::secure::parse_http_digest(text.trim()).with_context(|| {
+        format!(
+            "--http-auth {}: expected the 64 hex digits of a SHA-256 (e.g. the http.sha256 `netmarl keys` writes)",
+            file.display()
+        )
+    })
+}
+
 /// `--discovery` (`protocol::net::Discovery`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum DiscoveryArg {

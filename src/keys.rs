@@ -54,7 +54,12 @@ pub fn run(args: KeysArgs) -> Result<ExitCode> {
         args.out.join(protocol::secure::CA_FILE).display()
     );
     println!(
-        "  per role: <role>.cert.pem, <role>.key.pem (0600), <role>.dict (0600), <role>.json5 (0600)"
+        "  per role: <role>.cert.pem, <role>.key.pem (0600), <role>.dict (0600), <role>.json5 (0600); give each process its own files, ca.cert.pem, keys.json and http.sha256, nothing else"
+    );
+    println!(
+        "  HTTP reader token: {} (0600): every role started on its config here requires it on /state, /metrics and the dashboard (`Authorization: Bearer <token>`; Prometheus: `authorization: {{credentials_file: …}}`); roles hold only its SHA-256 ({})",
+        args.out.join(protocol::secure::HTTP_TOKEN_FILE).display(),
+        protocol::secure::HTTP_DIGEST_FILE
     );
     let plant = Role::Plant.config_file(&m.mount);
     let agent = Role::Agent(0).config_file(&m.mount);

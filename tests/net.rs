@@ -15,7 +15,7 @@ use marl_core::{Model, NetworkedSim};
 use serde_json::Value;
 
 mod common;
-use common::{Proc, bits, free_ports, http_get, state, wait_for, wait_or};
+use common::{Proc, bits, free_ports, http, http_get, state, state_as, wait_for, wait_or};
 
 struct Cluster {
     _dir: tempfile::TempDir,
@@ -27,6 +27,8 @@ struct Cluster {
     /// `netmarl router` processes, one per site (none without sites).
     routers: Vec<Proc>,
     router_http: Vec<SocketAddr>,
+    /// The key set's HTTP reader token when the run is secure (its roles' reads need it).
+    reader: Option<String>,
 }
 
 struct ClusterSpec {
@@ -258,6 +260,12 @@ impl ClusterSpec {
             agent_http,
             routers,
             router_http,
+            reader: self.keys.as_ref().map(|k| {
+                std::fs::read_to_string(k.join(protocol::secure::HTTP_TOKEN_FILE))
+                    .expect("the key set's reader token")
+                    .trim()
+                    .to_owned()
+            }),
         }
     }
 
@@ -292,10 +300,10 @@ impl ClusterSpec {
 
 impl Cluster {
     fn plant_state(&self) -> Option<Value> {
-        state(self.plant_http)
+        state_as(self.plant_http, self.reader.as_deref())
     }
     fn agent_state(&self, i: usize) -> Option<Value> {
-        state(self.agent_http[i])
+        state_as(self.agent_http[i], self.reader.as_deref())
     }
     fn plant_round(&self) -> u64 {
         self.plant_state()
@@ -1320,6 +1328,7 @@ fn the_acl_keeps_rewards_private_drops_impersonation_and_refuses_outsiders() {
         let agent0_ep = listen_endpoint(&c.agents[0]);
         let stop = Arc::new(AtomicBool::new(false));
         let http0 = c.agent_http[0];
+        let reader = c.reader.clone();
         let pk = protocol::Keys::new("t").unwrap();
         // The curious agent: agent 1's own credentials, a second session of its own.
         let curious = probe(
@@ -1329,7 +1338,11 @@ fn the_acl_keeps_rewards_private_drops_impersonation_and_refuses_outsiders() {
             vec![pk.reward(0), pk.reward(1)],
             Some((
                 k,
-                Box::new(move || state(http0).and_then(|s| s["round"].as_u64()).unwrap_or(0)),
+                Box::new(move || {
+                    state_as(http0, reader.as_deref())
+                        .and_then(|s| s["round"].as_u64())
+                        .unwrap_or(0)
+                }),
             )),
             stop.clone(),
         );
@@ -1369,6 +1382,34 @@ fn the_acl_keeps_rewards_private_drops_impersonation_and_refuses_outsiders() {
                         stop.clone(),
                     ),
                 ));
+            }
+        }
+        // The curious agent's HTTP reads: it holds agent 1's files, not the reader token.
+        // Secure: every other role's /state and /metrics answer 401 (with a wrong token
+        // too) while /healthz answers; plain: they answer 200 (the control).
+        wait_for("the run under way", Duration::from_secs(60), || {
+            (c.plant_round() > 10).then_some(())
+        });
+        let wrong = c.reader.as_deref().map(|t| format!("Bearer {t}x"));
+        for (who, addr) in std::iter::once(("plant".to_string(), c.plant_http)).chain(
+            [0, 2, 3]
+                .into_iter()
+                .map(|i| (format!("agent {i}"), c.agent_http[i])),
+        ) {
+            let healthz = http(addr, "GET", "/healthz", &[], b"").map(|r| r.0);
+            assert_eq!(healthz, Some(200), "{who}'s /healthz");
+            for path in ["/state", "/metrics"] {
+                let open = http(addr, "GET", path, &[], b"").map(|r| r.0);
+                let expected = if secure { 401 } else { 200 };
+                assert_eq!(
+                    open,
+                    Some(expected),
+                    "secure = {secure}: {who} {path} without a token"
+                );
+                if let Some(w) = &wrong {
+                    let got = http(addr, "GET", path, &[("Authorization", w)], b"").map(|r| r.0);
+                    assert_eq!(got, Some(401), "{who} {path} with a wrong token");
+                }
             }
         }
         let done = c.plant.finish(Duration::from_secs(300));

@@ -72,6 +72,8 @@ pub struct AgentOptions {
     pub data: DataDir,
     /// Address of `/healthz`, `/metrics`, `/state` (none: no HTTP).
     pub http: Option<SocketAddr>,
+    /// Who may read `/state` and `/metrics` (a secure run's reader token; none: anyone).
+    pub http_auth: Option<runtime::http::ReaderAuth>,
     /// How long to keep asking for the run spec before giving up.
     pub spec_timeout: Duration,
 }
@@ -157,7 +159,8 @@ async fn serve(
         .with_unreachable_after(unreachable_after);
     let (tx, mut rx) = runtime::events::channel(EVENT_QUEUE);
     let status = Arc::new(AgentStatus::new(core.view().clone(), tx.dropped_counter()));
-    let http = runtime::http::serve_status(opts.http, status.clone()).await?;
+    let http =
+        runtime::http::serve_status(opts.http, status.clone(), opts.http_auth.clone()).await?;
     let declared = match Declared::new(session, keys, &model, me, &status, tx).await {
         Ok(d) => d,
         Err(e) => {

@@ -59,6 +59,9 @@ pub struct DashboardOptions {
     pub retention: u64,
     /// Bearer token of the mutating endpoints (none: they answer 401).
     pub token: Option<String>,
+    /// Who may read the page, the API and `/metrics` (a secure run's reader token; none:
+    /// anyone who reaches the port). `/healthz` stays open.
+    pub reader: Option<runtime::http::ReaderAuth>,
     /// How long to wait for the plant's run spec.
     pub spec_timeout: Duration,
     /// How long an agent's state query or a control request may take.
@@ -83,6 +86,7 @@ impl DashboardOptions {
             fresh: false,
             retention: 100_000,
             token: None,
+            reader: None,
             spec_timeout: Duration::from_secs(60),
             state_timeout: Duration::from_secs(1),
             poll_every: Duration::from_secs(1),
@@ -167,7 +171,10 @@ async fn serve(
         hub: hub.clone(),
         io: io.clone(),
     };
-    let server = runtime::http::Server::serve(listener, router(state))?;
+    let server = runtime::http::Server::serve(
+        listener,
+        runtime::http::guard_reads(router(state), opts.reader.clone()),
+    )?;
     info!(
         "dashboard on http://{} (run `{}`, N = {})",
         server.local_addr(),

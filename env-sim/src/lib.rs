@@ -63,6 +63,8 @@ pub struct PlantOptions {
     pub data: DataDir,
     /// Address of `/healthz`, `/metrics`, `/state`.
     pub http: Option<SocketAddr>,
+    /// Who may read `/state` and `/metrics` (a secure run's reader token; none: anyone).
+    pub http_auth: Option<runtime::http::ReaderAuth>,
     /// Stop after this many rounds (none: run until shutdown).
     pub rounds: Option<u64>,
 }
@@ -97,7 +99,8 @@ pub async fn run(
     let ckpt_path = opts.data.file("plant.ckpt");
     let mut core = PlantCore::new(&opts.spec, opts.rounds, restore(&ckpt_path)?)?;
     let status = Arc::new(PlantStatus::new(core.snapshot()));
-    let http = runtime::http::serve_status(opts.http, status.clone()).await?;
+    let http =
+        runtime::http::serve_status(opts.http, status.clone(), opts.http_auth.clone()).await?;
     let session = match SessionHandle::connect(&opts.network).await {
         Ok(s) => s,
         Err(e) => {

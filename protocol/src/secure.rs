@@ -9,9 +9,14 @@
 //! | `<role>.dict` | `user:password` of every role that may dial this one | 0600 |
 //! | `<role>.json5` | the role's zenoh config: mutual TLS, user/password, the run's ACL | 0600 |
 //! | `keys.json` | [`Manifest`]: run, N, roles, validity | 0644 |
+//! | `http.token` | the run's HTTP reader token: what Prometheus and operators present to read `/state` and `/metrics` | 0600 |
+//! | `http.sha256` | its SHA-256 (hex): what every role holds to check it | 0644 |
 //!
 //! Roles are `plant`, `agent-<i>` and `dashboard`. A process is started with
-//! `--zenoh-config <dir>/<role>.json5` and `tls/…` endpoints.
+//! `--zenoh-config <dir>/<role>.json5` and `quic/…` endpoints. A role started on a key
+//! set's config requires the reader token on its HTTP reads ([`http_digest_for`]); a
+//! role's container needs its own files, `ca.cert.pem`, `keys.json` and `http.sha256`
+//! ([`Role::files`]), never another role's key or the token.
 //!
 //! **Identity is the certificate.** Mutual TLS tells both ends of every link the other's
 //! common name, and the ACL's subjects are common names. User/password is a second factor
@@ -54,6 +59,70 @@ pub const DEFAULT_LOG_FILTER: &str = "info,zenoh=warn,zenoh_link_commons::quic::
 pub const CA_FILE: &str = "ca.cert.pem";
 /// The manifest's file name in a key directory.
 pub const MANIFEST_FILE: &str = "keys.json";
+/// The HTTP reader token's file name in a key directory (secret: the readers' only).
+pub const HTTP_TOKEN_FILE: &str = "http.token";
+/// The file of the reader token's SHA-256, hex (every role's, public).
+pub const HTTP_DIGEST_FILE: &str = "http.sha256";
+
+/// SHA-256 of an HTTP reader token: what a role compares a presented token's digest to.
+pub fn token_digest(token: &str) -> [u8; 32] {
+    use sha2::Digest;
+    sha2::Sha256::digest(token.as_bytes()).into()
+}
+
+/// The reader-token digest a role started with `--zenoh-config config` must enforce:
+/// `Some` when the config lies in a `netmarl keys` directory (a manifest beside it),
+/// read from that directory's [`HTTP_DIGEST_FILE`]; `None` for any other config. A key
+/// set without the digest (written before it existed) is an error, not an open server.
+pub fn http_digest_for(config: &Path) -> Result<Option<[u8; 32]>, SecureError> {
+    let Some(dir) = config.parent() else {
+        return Ok(None);
+    };
+    if !dir.join(MANIFEST_FILE).exists() {
+        return Ok(None);
+    }
+    read_http_digest(dir).map(Some)
+}
+
+/// Reads `<dir>/http.sha256` (64 hex digits, surrounding whitespace ignored).
+pub fn read_http_digest(dir: &Path) -> Result<[u8; 32], SecureError> {
+    let path = dir.join(HTTP_DIGEST_FILE);
+    let text = std::fs::read_to_string(&path).map_err(|source| {
+        if source.kind() == std::io::ErrorKind::NotFound {
+            SecureError::Invalid(format!(
+                "{} is missing: this key set predates HTTP reader tokens; regenerate it (netmarl keys --force)",
+                path.display()
+            ))
+        } else {
+            SecureError::Io {
+                path: path.clone(),
+                source,
+            }
+        }
+    })?;
+    parse_http_digest(text.trim()).ok_or_else(|| {
+        SecureError::Invalid(format!(
+            "{}: expected the 64 hex digits of a SHA-256",
+            path.display()
+        ))
+    })
+}
+
+/// The 32 bytes of a SHA-256 written as 64 hex digits (none: anything else).
+pub fn parse_http_digest(hex: &str) -> Option<[u8; 32]> {
+    if hex.len() != 64 || !hex.bytes().all(|b| b.is_ascii_hexdigit()) {
+        return None;
+    }
+    let mut out = [0u8; 32];
+    for (i, b) in out.iter_mut().enumerate() {
+        *b = u8::from_str_radix(&hex[2 * i..2 * i + 2], 16).ok()?;
+    }
+    Some(out)
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
 
 /// One process's identity in a run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
@@ -79,6 +148,25 @@ impl Role {
     /// `<dir>/<role>.json5`, the role's zenoh config.
     pub fn config_file(&self, dir: &Path) -> PathBuf {
         dir.join(format!("{}.json5", self.name()))
+    }
+
+    /// The files of a key directory this role's process needs (a container mounts these
+    /// and nothing else): the CA certificate, the manifest, the reader-token digest, its
+    /// certificate, key and config, and its dictionary when one is dialed.
+    pub fn files(&self) -> Vec<String> {
+        let name = self.name();
+        let mut files = vec![
+            CA_FILE.to_string(),
+            MANIFEST_FILE.to_string(),
+            HTTP_DIGEST_FILE.to_string(),
+            format!("{name}.cert.pem"),
+            format!("{name}.key.pem"),
+            format!("{name}.json5"),
+        ];
+        if *self != Role::Dashboard {
+            files.push(format!("{name}.dict"));
+        }
+        files
     }
 
     /// Every role of a run of `n` agents.
@@ -229,6 +317,15 @@ pub fn generate(opts: &KeyOptions) -> Result<Manifest, SecureError> {
     for idx in 0..roles.len() {
         set.write_role(idx, &issuer, &validity)?;
     }
+    // The HTTP reader token: the readers (Prometheus, operators) get it, the roles only
+    // its digest, so a role's files never let it read another role's `/state`.
+    let token = password();
+    write_file(&opts.out.join(HTTP_TOKEN_FILE), &format!("{token}\n"), true)?;
+    write_file(
+        &opts.out.join(HTTP_DIGEST_FILE),
+        &format!("{}\n", hex(&token_digest(&token))),
+        false,
+    )?;
     let manifest = Manifest {
         run: opts.run.clone(),
         agents: opts.agents,
@@ -274,7 +371,9 @@ fn remove_previous(dir: &Path) -> Result<(), SecureError> {
         let ours = [".cert.pem", ".key.pem", ".dict", ".json5"]
             .iter()
             .any(|x| name.ends_with(x))
-            || name == MANIFEST_FILE;
+            || name == MANIFEST_FILE
+            || name == HTTP_TOKEN_FILE
+            || name == HTTP_DIGEST_FILE;
         if ours {
             std::fs::remove_file(&path).map_err(io(&path))?;
         }
@@ -614,6 +713,78 @@ mod tests {
             serde_json::from_str(&std::fs::read_to_string(opts.out.join(MANIFEST_FILE)).unwrap())
                 .unwrap();
         assert_eq!((m2.run.as_str(), m2.agents), ("t", 2));
+    }
+
+    #[test]
+    fn a_key_set_holds_the_reader_token_its_roles_hold_only_the_digest_of() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("keys");
+        generate(&KeyOptions {
+            run: "t".into(),
+            agents: 2,
+            out: out.clone(),
+            mount: None,
+            valid_days: 1,
+            force: false,
+        })
+        .unwrap();
+        let token = std::fs::read_to_string(out.join(HTTP_TOKEN_FILE)).unwrap();
+        let token = token.trim();
+        assert_eq!(token.len(), 32);
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            let mode =
+                |f: &str| std::fs::metadata(out.join(f)).unwrap().permissions().mode() & 0o777;
+            assert_eq!(mode(HTTP_TOKEN_FILE), 0o600);
+            assert_eq!(mode(HTTP_DIGEST_FILE), 0o644);
+        }
+        // Every role's config leads to the digest of that token, and nothing a role
+        // needs is the token itself.
+        for role in Role::all(2) {
+            let d = http_digest_for(&role.config_file(&out)).unwrap();
+            assert_eq!(d, Some(token_digest(token)), "{role}");
+            assert_ne!(d, Some(token_digest("wrong")));
+            let files = role.files();
+            assert!(
+                !files.iter().any(|f| f == HTTP_TOKEN_FILE),
+                "{role}: {files:?}"
+            );
+            for f in &files {
+                assert!(
+                    out.join(f).exists(),
+                    "{role} needs {f}, which the set lacks"
+                );
+            }
+            let others = Role::all(2).into_iter().filter(|r| *r != role);
+            for other in others {
+                let key = format!("{other}.key.pem");
+                assert!(!files.contains(&key), "{role} gets {key}");
+            }
+        }
+        // A config outside a key set means no reader token; a key set whose digest is
+        // gone (an older set) is refused, not served openly.
+        let plain = dir.path().join("plain.json5");
+        std::fs::write(&plain, "{}").unwrap();
+        assert_eq!(http_digest_for(&plain).unwrap(), None);
+        std::fs::remove_file(out.join(HTTP_DIGEST_FILE)).unwrap();
+        let e = http_digest_for(&Role::Plant.config_file(&out)).unwrap_err();
+        assert!(e.to_string().contains("regenerate"), "{e}");
+        std::fs::write(out.join(HTTP_DIGEST_FILE), "abc\n").unwrap();
+        let e = http_digest_for(&Role::Plant.config_file(&out)).unwrap_err();
+        assert!(e.to_string().contains("64 hex digits"), "{e}");
+        // --force removes both files with the rest.
+        generate(&KeyOptions {
+            run: "t".into(),
+            agents: 2,
+            out: out.clone(),
+            mount: None,
+            valid_days: 1,
+            force: true,
+        })
+        .unwrap();
+        let again = std::fs::read_to_string(out.join(HTTP_TOKEN_FILE)).unwrap();
+        assert_ne!(again.trim(), token, "a fresh set has a fresh token");
     }
 
     #[test]

@@ -1,16 +1,21 @@
 //! The status server of a daemon (`/healthz`, `/state`, `/metrics`), with graceful
-//! shutdown: stopping it lets requests in flight finish, for a bounded time.
+//! shutdown: stopping it lets requests in flight finish, for a bounded time; and the
+//! reader guard ([`ReaderAuth`], [`guard_reads`]) of a secure run's HTTP: every read but
+//! `/healthz` needs the run's reader token.
 
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Duration;
 
 use axum::Router;
-use axum::extract::State;
-use axum::http::header;
+use axum::extract::{Request, State};
+use axum::http::{HeaderMap, Method, StatusCode, header};
+use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
+use base64::Engine;
 use prometheus_client::registry::Registry;
+use subtle::ConstantTimeEq;
 use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
 
@@ -27,13 +32,105 @@ pub trait Status: Send + Sync + 'static {
     fn metrics(&self, registry: &mut Registry);
 }
 
-/// `/healthz`, `/state` and `/metrics` over `status`.
-pub fn status_router(status: Arc<dyn Status>) -> Router {
-    Router::new()
+/// `/healthz`, `/state` and `/metrics` over `status`; with `auth`, `/state` and
+/// `/metrics` need the reader token ([`guard_reads`]).
+pub fn status_router(status: Arc<dyn Status>, auth: Option<ReaderAuth>) -> Router {
+    let app = Router::new()
         .route("/healthz", get(|| async { "ok\n" }))
         .route("/state", get(state))
         .route("/metrics", get(metrics))
-        .with_state(status)
+        .with_state(status);
+    guard_reads(app, auth)
+}
+
+/// Who may read a secure run's HTTP: the holders of its reader token, checked against
+/// the token's SHA-256 (the only form a role holds, `protocol::secure::HTTP_DIGEST_FILE`).
+#[derive(Clone)]
+pub struct ReaderAuth {
+    digest: [u8; 32],
+}
+
+impl std::fmt::Debug for ReaderAuth {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("ReaderAuth(..)")
+    }
+}
+
+impl ReaderAuth {
+    /// Readers presenting the token whose SHA-256 is `digest`.
+    pub fn new(digest: [u8; 32]) -> Self {
+        Self { digest }
+    }
+
+    /// Whether `headers` carry the token: `Authorization: Bearer <token>` (Prometheus,
+    /// scripts) or `Basic` with the token as the password and any user name (a browser's
+    /// own prompt). The presented token's digest is compared in constant time.
+    pub fn allows(&self, headers: &HeaderMap) -> bool {
+        let Some(value) = headers
+            .get(header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok())
+        else {
+            return false;
+        };
+        let token = match value.split_once(' ') {
+            Some((scheme, rest)) if scheme.eq_ignore_ascii_case("bearer") => {
+                Some(rest.trim().to_string())
+            }
+            Some((scheme, rest)) if scheme.eq_ignore_ascii_case("basic") => {
+                base64::engine::general_purpose::STANDARD
+                    .decode(rest.trim())
+                    .ok()
+                    .and_then(|b| String::from_utf8(b).ok())
+                    .and_then(|up| up.split_once(':').map(|(_, p)| p.to_string()))
+            }
+            _ => None,
+        };
+        match token {
+            Some(t) if !t.is_empty() => {
+                bool::from(protocol::secure::token_digest(&t).ct_eq(&self.digest))
+            }
+            _ => false,
+        }
+    }
+}
+
+/// `app` with every `GET` and `HEAD` but `/healthz` behind `auth` (none: unchanged).
+/// Other methods pass: the dashboard's mutations have their own token. A refused read
+/// gets 401 with a `Basic` challenge, so a browser asks for the token itself.
+pub fn guard_reads(app: Router, auth: Option<ReaderAuth>) -> Router {
+    match auth {
+        None => app,
+        Some(auth) => app.layer(axum::middleware::from_fn(
+            move |req: Request, next: Next| {
+                let auth = auth.clone();
+                async move {
+                    let read = req.method() == Method::GET || req.method() == Method::HEAD;
+                    if !read || req.uri().path() == "/healthz" || auth.allows(req.headers()) {
+                        next.run(req).await
+                    } else {
+                        unauthorized()
+                    }
+                }
+            },
+        )),
+    }
+}
+
+fn unauthorized() -> Response {
+    (
+        StatusCode::UNAUTHORIZED,
+        [
+            (
+                header::WWW_AUTHENTICATE,
+                "Basic realm=\"netmarl\", charset=\"UTF-8\"",
+            ),
+            (header::CONTENT_TYPE, "text/plain; charset=utf-8"),
+        ],
+        "401: this run is secure; reading its HTTP needs the run's reader token \
+         (`Authorization: Bearer <token>`, or any user name with the token as password), \
+         the file http.token that `netmarl keys` wrote\n",
+    )
+        .into_response()
 }
 
 async fn state(State(st): State<Arc<dyn Status>>) -> impl IntoResponse {
@@ -100,13 +197,15 @@ impl Server {
     }
 }
 
-/// Starts the status server of `status` on `addr`, if an address is configured.
+/// Starts the status server of `status` on `addr`, if an address is configured, with
+/// its reads behind `auth` when given.
 pub async fn serve_status(
     addr: Option<SocketAddr>,
     status: Arc<dyn Status>,
+    auth: Option<ReaderAuth>,
 ) -> Result<Option<Server>, RuntimeError> {
     match addr {
-        Some(addr) => Ok(Some(Server::bind(addr, status_router(status)).await?)),
+        Some(addr) => Ok(Some(Server::bind(addr, status_router(status, auth)).await?)),
         None => Ok(None),
     }
 }
@@ -134,8 +233,12 @@ mod tests {
     }
 
     async fn get(addr: SocketAddr, path: &str) -> String {
+        get_with(addr, path, "").await
+    }
+
+    async fn get_with(addr: SocketAddr, path: &str, extra: &str) -> String {
         let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
-        let req = format!("GET {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n");
+        let req = format!("GET {path} HTTP/1.1\r\nHost: x\r\n{extra}Connection: close\r\n\r\n");
         s.write_all(req.as_bytes()).await.unwrap();
         let mut out = String::new();
         s.read_to_string(&mut out).await.unwrap();
@@ -146,7 +249,7 @@ mod tests {
     async fn serves_the_three_routes_and_stops_gracefully() {
         let server = Server::bind(
             "127.0.0.1:0".parse().unwrap(),
-            status_router(Arc::new(Fixed)),
+            status_router(Arc::new(Fixed), None),
         )
         .await
         .unwrap();
@@ -160,5 +263,54 @@ mod tests {
             .await
             .unwrap();
         assert!(tokio::net::TcpStream::connect(addr).await.is_err());
+    }
+
+    #[tokio::test]
+    async fn a_guarded_server_reads_only_with_the_token_and_healthz_stays_open() {
+        let token = "s3cret-token";
+        let auth = ReaderAuth::new(protocol::secure::token_digest(token));
+        let server = Server::bind(
+            "127.0.0.1:0".parse().unwrap(),
+            status_router(Arc::new(Fixed), Some(auth)),
+        )
+        .await
+        .unwrap();
+        let addr = server.local_addr();
+        let status = |r: &str| r.split_whitespace().nth(1).unwrap_or("").to_string();
+        assert_eq!(status(&get(addr, "/healthz").await), "200");
+        let basic = |up: &str| {
+            format!(
+                "Authorization: Basic {}\r\n",
+                base64::engine::general_purpose::STANDARD.encode(up)
+            )
+        };
+        for path in ["/state", "/metrics"] {
+            let refused = [
+                String::new(),
+                "Authorization: Bearer s3cret-tokeN\r\n".into(),
+                "Authorization: Bearer \r\n".into(),
+                "Authorization: Token s3cret-token\r\n".into(),
+                basic("prometheus:wrong"),
+                basic("s3cret-token"),
+            ];
+            for h in &refused {
+                let r = get_with(addr, path, h).await;
+                assert_eq!(status(&r), "401", "{path} with {h:?}: {r}");
+                assert!(r.contains("Basic realm"), "{r}");
+                assert!(
+                    !r.contains("netmarl_test_things") && !r.contains("\"ok\""),
+                    "{r}"
+                );
+            }
+            for h in [
+                "Authorization: Bearer s3cret-token\r\n".to_string(),
+                "authorization: bearer s3cret-token\r\n".to_string(),
+                basic("anyone:s3cret-token"),
+            ] {
+                let r = get_with(addr, path, &h).await;
+                assert_eq!(status(&r), "200", "{path} with {h:?}: {r}");
+            }
+        }
+        server.shutdown().await;
     }
 }

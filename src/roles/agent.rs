@@ -9,7 +9,7 @@ use anyhow::{Context, Result};
 use clap::Args;
 
 use super::{runtime, shutdown_signal};
-use crate::args::NetArgs;
+use crate::args::{HttpAuthArgs, NetArgs};
 
 /// `netmarl agent`.
 #[derive(Debug, Args)]
@@ -31,6 +31,8 @@ pub struct AgentArgs {
     /// Address of /healthz, /metrics, /state.
     #[arg(long)]
     http: Option<SocketAddr>,
+    #[command(flatten)]
+    http_auth: HttpAuthArgs,
     /// How long to wait for the plant's run spec, seconds.
     #[arg(long, default_value_t = 60)]
     spec_timeout_s: u64,
@@ -47,6 +49,7 @@ pub fn agent(args: AgentArgs) -> Result<ExitCode> {
             fresh: args.fresh,
         },
         http: args.http,
+        http_auth: args.http_auth.reader(&args.net)?,
         spec_timeout: Duration::from_secs(args.spec_timeout_s),
     };
     let view = runtime()?

@@ -11,7 +11,7 @@ use clap::Args;
 use protocol::NetOptions;
 
 use super::{runtime, shutdown_signal};
-use crate::args::NetArgs;
+use crate::args::{HttpAuthArgs, NetArgs};
 
 /// Where the dashboard listens unless told otherwise.
 pub const DEFAULT_DASHBOARD: &str = "127.0.0.1:18000";
@@ -30,6 +30,8 @@ pub struct DashboardArgs {
     /// HTTP address of the API and the page (keep it on 127.0.0.1 unless a proxy guards it).
     #[arg(long, default_value = DEFAULT_DASHBOARD, env = "NETMARL_DASHBOARD_ADDR")]
     http: SocketAddr,
+    #[command(flatten)]
+    http_auth: HttpAuthArgs,
     /// History database (SQLite); curves survive a restart.
     #[arg(
         long,
@@ -67,6 +69,7 @@ pub fn dashboard(args: DashboardArgs) -> Result<ExitCode> {
         (!args.no_history).then_some(args.db),
         token,
     );
+    opts.reader = args.http_auth.reader(&args.net)?;
     opts.retention = args.retention;
     opts.fresh = args.fresh;
     opts.spec_timeout = Duration::from_secs(args.spec_timeout_s);

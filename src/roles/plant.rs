@@ -9,7 +9,7 @@ use clap::Args;
 use tracing::info;
 
 use super::{runtime, shutdown_signal};
-use crate::args::{NetArgs, SpecArgs};
+use crate::args::{HttpAuthArgs, NetArgs, SpecArgs};
 
 /// `netmarl plant`.
 #[derive(Debug, Args)]
@@ -27,6 +27,8 @@ pub struct PlantArgs {
     /// Address of /healthz, /metrics, /state.
     #[arg(long)]
     http: Option<SocketAddr>,
+    #[command(flatten)]
+    http_auth: HttpAuthArgs,
     /// Stop after this many rounds.
     #[arg(long)]
     rounds: Option<u64>,
@@ -43,6 +45,7 @@ pub fn plant(args: PlantArgs) -> Result<ExitCode> {
             fresh: args.fresh,
         },
         http: args.http,
+        http_auth: args.http_auth.reader(&args.net)?,
         rounds: args.rounds,
     };
     let view = runtime()?

@@ -29,7 +29,7 @@ use serde::Serialize;
 use tracing::info;
 
 use super::{runtime as tokio_runtime, shutdown_signal};
-use crate::args::NetArgs;
+use crate::args::{HttpAuthArgs, NetArgs};
 
 /// `netmarl router`.
 #[derive(Debug, Args)]
@@ -39,6 +39,8 @@ pub struct RouterArgs {
     /// Address of /healthz, /metrics, /state.
     #[arg(long)]
     http: Option<SocketAddr>,
+    #[command(flatten)]
+    http_auth: HttpAuthArgs,
 }
 
 /// One session of the router: the node at its other end and the links it rides.
@@ -154,19 +156,27 @@ impl Status for Tracker {
 
 /// Runs the router until a shutdown signal; prints its final view as one JSON line.
 pub fn router(args: RouterArgs) -> Result<ExitCode> {
-    let view = tokio_runtime()?.block_on(serve(args.net.options(), args.http))?;
+    let view = tokio_runtime()?.block_on(serve(
+        args.net.options(),
+        args.http,
+        args.http_auth.reader(&args.net)?,
+    ))?;
     println!("{}", serde_json::to_string(&view).context("router view")?);
     Ok(ExitCode::SUCCESS)
 }
 
-async fn serve(opts: protocol::NetOptions, http_addr: Option<SocketAddr>) -> Result<RouterView> {
+async fn serve(
+    opts: protocol::NetOptions,
+    http_addr: Option<SocketAddr>,
+    auth: Option<http::ReaderAuth>,
+) -> Result<RouterView> {
     // The same preflight as the other roles': each listen endpoint and its lane companion.
     for endpoint in protocol::net::lane_endpoints(&opts.listen, opts.lossy_lane) {
         runtime::session::check_free(&endpoint)?;
     }
     // The status server first: /healthz answers from the start.
     let tracker = Arc::new(Tracker::default());
-    let server = http::serve_status(http_addr, tracker.clone()).await?;
+    let server = http::serve_status(http_addr, tracker.clone(), auth).await?;
     let session = zenoh::open(protocol::router_config(&opts)?)
         .await
         .zenoh("open the router session")?;

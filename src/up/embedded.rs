@@ -75,8 +75,19 @@ pub async fn run_embedded(run: EmbeddedRun, stop: impl Future<Output = ()>) -> O
     // some and not others, and a neighbour that left is mixed without: final states
     // would depend on who stopped first. Each round ends within the gossip deadline.
     let last_round_grace = Duration::from_millis(run.spec.timing.gossip_deadline_ms + 200);
+    // A secure run's HTTP reads need its reader token (the key set's digest).
+    let reader = match run.layout.reader() {
+        Ok(r) => r,
+        Err(e) => {
+            return Outcome {
+                plant: Err(e),
+                agents: Vec::new(),
+                dashboard: None,
+            };
+        }
+    };
     let session = shared.as_ref().map(|s| s.session().clone());
-    let mut started = start(run, session);
+    let mut started = start(run, session, reader);
     let plant = wait_plant(&mut started, last_round_grace, stop).await;
     let outcome = finish(started, plant).await;
     if let Some(s) = shared
@@ -114,7 +125,11 @@ fn network(net: protocol::NetOptions, shared: &Option<protocol::zenoh::Session>)
 }
 
 /// Spawns every role; they all stop when `Started::stop` is set.
-fn start(run: EmbeddedRun, shared: Option<protocol::zenoh::Session>) -> Started {
+fn start(
+    run: EmbeddedRun,
+    shared: Option<protocol::zenoh::Session>,
+    reader: Option<runtime::http::ReaderAuth>,
+) -> Started {
     let (stop, stop_rx) = watch::channel(false);
     let stopped = |mut rx: watch::Receiver<bool>| async move {
         let _ = rx.wait_for(|s| *s).await;
@@ -132,6 +147,7 @@ fn start(run: EmbeddedRun, shared: Option<protocol::zenoh::Session>) -> Started 
                 network: network(l.agent_net(i), &shared),
                 data: data.clone(),
                 http: run.http.then_some(l.agent_http[i]),
+                http_auth: reader.clone(),
                 spec_timeout: Duration::from_secs(60),
             };
             let stopped = stopped(stop_rx.clone());
@@ -142,6 +158,7 @@ fn start(run: EmbeddedRun, shared: Option<protocol::zenoh::Session>) -> Started 
         network: network(l.plant_net(), &shared),
         data,
         http: run.http.then_some(l.plant_http),
+        http_auth: reader.clone(),
         rounds: run.rounds,
         spec: run.spec,
     };
@@ -149,6 +166,7 @@ fn start(run: EmbeddedRun, shared: Option<protocol::zenoh::Session>) -> Started 
     let plant = tokio::spawn(async move { Ok(env_sim::run(plant_opts, plant_stopped).await?) });
     let dashboard = run.dashboard.map(|mut opts| {
         opts.shared_session = shared.clone();
+        opts.reader = reader.clone();
         let stopped = stopped(stop_rx.clone());
         tokio::spawn(async move { Ok(dashboard::run(opts, stopped).await?) })
     });

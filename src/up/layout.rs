@@ -119,6 +119,15 @@ impl Layout {
         self.keys.as_deref().map(|d| role.config_file(d))
     }
 
+    /// Who may read the roles' HTTP: the key set's reader token when secure.
+    pub fn reader(&self) -> anyhow::Result<Option<runtime::http::ReaderAuth>> {
+        let Some(dir) = &self.keys else {
+            return Ok(None);
+        };
+        let digest = protocol::secure::read_http_digest(dir)?;
+        Ok(Some(runtime::http::ReaderAuth::new(digest)))
+    }
+
     /// Switches to secure: `quic/` endpoints and the key set in `keys`.
     pub fn secure(mut self, keys: PathBuf) -> Self {
         let quic = |e: &mut String| {

@@ -181,6 +181,12 @@ fn banner(args: &UpArgs, spec: &RunSpec, l: &Layout) {
             "  secure: QUIC with mutual TLS + user/password + default-deny ACL, fresh keys every start in {}",
             dir.display()
         );
+        println!(
+            "  HTTP reads (every /state and /metrics, the dashboard's page and API) need the reader token {}:\n    curl -H \"Authorization: Bearer $(cat {})\" http://{}/state   (a browser asks: any user, the token as password)",
+            dir.join(protocol::secure::HTTP_TOKEN_FILE).display(),
+            dir.join(protocol::secure::HTTP_TOKEN_FILE).display(),
+            l.plant_http
+        );
     }
     println!(
         "  plant:  http://{}/state   (zenoh {})",

@@ -51,7 +51,16 @@ pub fn bits(v: &Value) -> Vec<u64> {
 }
 
 pub fn state(addr: SocketAddr) -> Option<Value> {
-    serde_json::from_str(&http_get(addr, "/state")?).ok()
+    state_as(addr, None)
+}
+
+/// `/state` as JSON, presenting `token` (a secure run's reader token) when given.
+pub fn state_as(addr: SocketAddr, token: Option<&str>) -> Option<Value> {
+    let auth = token.map(|t| format!("Bearer {t}"));
+    let headers: Vec<(&str, &str)> = auth.iter().map(|a| ("Authorization", a.as_str())).collect();
+    let (status, body) = http(addr, "GET", "/state", &headers, b"")?;
+    (status == 200).then_some(())?;
+    serde_json::from_str(&body).ok()
 }
 
 pub fn wait_for<T>(what: &str, timeout: Duration, f: impl FnMut() -> Option<T>) -> T {
