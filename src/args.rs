@@ -420,11 +420,14 @@ mod tests {
         let argv: Vec<&str> = NON_DEFAULT.iter().flat_map(|(f, v)| [*f, *v]).collect();
         let changed_args = parse(&argv);
         let changed = fields(&changed_args.spec().unwrap());
-        // Every field of the spec but the protocol version moves with some flag: a field
-        // added to RunSpec / RunConfig / Timing without a flag stays at its default here.
+        // Every field of the spec but the constants of the wire form (the protocol
+        // version, the scalar dimensions, the simulated plant's model name) moves with
+        // some flag: a field added to RunSpec / RunConfig / Timing without a flag stays at
+        // its default here.
+        let constant = ["v", "agents.state_dim", "agents.action_dim", "plant.model"];
         let unchanged: Vec<&String> = changed
             .iter()
-            .filter(|(k, v)| k.as_str() != "v" && default.get(*k) == Some(*v))
+            .filter(|(k, v)| !constant.contains(&k.as_str()) && default.get(*k) == Some(*v))
             .map(|(k, _)| k)
             .collect();
         assert!(
@@ -432,7 +435,7 @@ mod tests {
             "fields no flag changes: {unchanged:?}"
         );
         assert_eq!(
-            changed.len() - 1,
+            changed.len() - constant.len(),
             NON_DEFAULT.len(),
             "one spec field per flag: {:?}",
             changed.keys().collect::<Vec<_>>()

@@ -92,7 +92,7 @@ fn the_dashboard_reports_what_the_agents_report_and_keeps_history_across_a_resta
     );
     assert_eq!(run["n"], N);
     assert_eq!(run["agents_expected"], N);
-    assert_eq!(run["spec"]["config"]["n"], N);
+    assert_eq!(run["spec"]["agents"]["n"], N);
     assert!(run["reward"]["window"].as_f64().unwrap().is_finite());
 
     // 2. Pause (with the token): the whole run holds still, so values can be compared exactly.

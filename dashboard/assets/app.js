@@ -285,7 +285,7 @@ async function refresh() {
     const [run, agents, topo, loss] = await Promise.all([getJson("/api/v1/run"), getJson("/api/v1/agents"),
       getJson("/api/v1/topology"), getJson("/api/v1/edges")]);
     $("st-conn").hidden = true;
-    $("run-id").textContent = `run ${run.run} · N = ${run.n} · ${run.spec.config.critic} critic · ${run.spec.config.actor} actor · ${run.spec.config.weights} weights · topology ${run.spec.config.topology}`;
+    $("run-id").textContent = `run ${run.run} · N = ${run.n} · ${run.spec.agents.critic} critic · ${run.spec.agents.actor} actor · ${run.spec.agents.weights} weights · topology ${run.spec.agents.topology}`;
     $("st-round").textContent = run.round ?? "–";
     $("st-rps").textContent = fmt(run.rounds_per_second, 0);
     $("st-s").textContent = fmt(run.s);

@@ -127,7 +127,7 @@ async fn run_agents_and_topology_reflect_what_was_fed() {
     assert_eq!(run["round"], 11);
     assert_eq!(run["agents_alive"], N);
     assert_eq!(run["reward"]["window"], -0.75);
-    assert_eq!(run["spec"]["config"]["n"], N);
+    assert_eq!(run["spec"]["agents"]["n"], N);
 
     let (_, body) = call(&st, get("/api/v1/agents")).await;
     let rows: Vec<serde_json::Value> = serde_json::from_str(&body).unwrap();

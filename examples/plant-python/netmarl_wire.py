@@ -22,7 +22,7 @@ import math
 import struct
 from dataclasses import dataclass
 
-PROTOCOL_VERSION = 4
+PROTOCOL_VERSION = 5
 
 # The variant indices of the plant's message (the order of `PlantMsg`'s variants).
 PROMPT = 0

@@ -49,8 +49,9 @@ def default_spec(run, n, seed):
     return {
         "v": wire.PROTOCOL_VERSION,
         "run": run,
-        "config": {
-            "seed": seed, "n": n, "phi": 0.9, "sigma": 0.1, "reward": "cost",
+        # What the agents need (docs/PLANT-PROTOCOL.md, section 4.2).
+        "agents": {
+            "n": n, "state_dim": 1, "action_dim": 1, "seed": seed, "sigma": 0.1,
             "critic": "compat", "actor": "epg", "weights": "uniform", "mixing": "weighted",
             "topology": "random", "t0": 1000.0, "critic_exponent": 0.65,
             "actor_exponent": 0.85, "theta_max": 10.0, "step_rule": "scaled",
@@ -58,7 +59,19 @@ def default_spec(run, n, seed):
         "timing": {"gossip_deadline_ms": 400, "action_deadline_ms": 1000, "period_ms": 0,
                    "start_timeout_ms": 30000, "deadlines": "adaptive"},
         "checkpoint_every": 100,
+        # What describes this plant alone; the agents never read it. A plant of your own
+        # writes its own description here, or nothing.
+        "plant": {"model": "paper", "phi": 0.9, "reward": "cost"},
     }
+
+
+def paper_parameters(spec):
+    """`phi` and the reward sign of the paper's plant: from a `"model": "paper"` plant
+    section, else the Rust plant's defaults."""
+    p = spec.get("plant") or {}
+    if p.get("model") == "paper":
+        return p["phi"], p["reward"]
+    return 0.9, "cost"
 
 
 class PaperPlant:
@@ -126,7 +139,7 @@ class ReplayPlant:
         head = lines[0]
         self.spec, self.s = head["spec"], head["s0"]
         self.rows = [r for r in lines[1:] if "round" in r]
-        self.n = self.spec["config"]["n"]
+        self.n = self.spec["agents"]["n"]
         self.mismatches = []
 
     def state(self):
@@ -161,7 +174,7 @@ class Plant:
         self.zenoh = zenoh
         self.args, self.spec, self.physics = args, spec, physics
         self.run = spec["run"]
-        self.n = spec["config"]["n"]
+        self.n = spec["agents"]["n"]
         timing = spec["timing"]
         self.deadline = timing["action_deadline_ms"] / 1e3
         self.period = timing["period_ms"] / 1e3
@@ -466,14 +479,19 @@ def main():
                 spec = json.load(f)
         else:
             spec = default_spec(args.run, args.n or 5, args.seed)
-        c = spec["config"]
-        physics = PaperPlant(c["n"], c["phi"], c["reward"], c["seed"])
+        if spec.get("v") != wire.PROTOCOL_VERSION:
+            sys.exit(f"error: spec version {spec.get('v')}, this plant speaks {wire.PROTOCOL_VERSION}")
+        c = spec["agents"]
+        if c.get("state_dim") != 1 or c.get("action_dim") != 1:
+            sys.exit("error: this plant has a scalar state and scalar actions (state_dim = action_dim = 1)")
+        phi, reward = paper_parameters(spec)
+        physics = PaperPlant(c["n"], phi, reward, c["seed"])
     if spec.get("v") != wire.PROTOCOL_VERSION:
         sys.exit(f"error: spec version {spec.get('v')}, this plant speaks {wire.PROTOCOL_VERSION}")
     if args.j0:
         if args.replay:
             sys.exit("error: --j0 is the paper's plant's; a replay has no dynamics of its own")
-        print(json.dumps({"n": physics.n, "j_zero": physics.j_zero(spec["config"]["sigma"])}))
+        print(json.dumps({"n": physics.n, "j_zero": physics.j_zero(spec["agents"]["sigma"])}))
         return
     if not args.listen and not args.connect:
         sys.exit("error: give --listen (the agents dial it) and/or --connect")

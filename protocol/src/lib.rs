@@ -9,6 +9,7 @@ pub mod checkpoint;
 pub mod keys;
 pub mod net;
 pub mod secure;
+pub mod spec_form;
 pub mod view;
 pub mod wire;
 

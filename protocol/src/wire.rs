@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 /// Version of this contract; a message of another version is rejected.
-pub const PROTOCOL_VERSION: u32 = 4;
+pub const PROTOCOL_VERSION: u32 = 5;
 
 /// Timing of a run (all in milliseconds).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -137,9 +137,13 @@ impl Default for Timing {
     }
 }
 
-/// The run spec the plant serves: all an agent needs besides its id.
+/// The run spec the plant serves: all an agent needs besides its id. On the wire it is
+/// [`WireSpec`](crate::spec_form::WireSpec): the agents' part apart from the plant's.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(
+    try_from = "crate::spec_form::WireSpec",
+    into = "crate::spec_form::WireSpec"
+)]
 pub struct RunSpec {
     /// Protocol version.
     pub v: u32,
@@ -151,6 +155,25 @@ pub struct RunSpec {
     pub timing: Timing,
     /// Agents checkpoint every this many rounds.
     pub checkpoint_every: u64,
+}
+
+impl From<RunSpec> for crate::spec_form::WireSpec {
+    fn from(s: RunSpec) -> Self {
+        Self::from_spec(s.v, &s.run, &s.config, &s.timing, s.checkpoint_every)
+    }
+}
+
+impl TryFrom<crate::spec_form::WireSpec> for RunSpec {
+    type Error = crate::spec_form::FormError;
+    fn try_from(w: crate::spec_form::WireSpec) -> Result<Self, Self::Error> {
+        Ok(RunSpec {
+            config: w.config()?,
+            v: w.v,
+            run: w.run,
+            timing: w.timing,
+            checkpoint_every: w.checkpoint_every,
+        })
+    }
 }
 
 /// A run spec refused: the counted reason, and for people what exactly.
@@ -700,15 +723,34 @@ pub const SPEC_BYTES_MAX: usize = 1 << 20;
 /// Decodes the run spec the plant served for run `run`: size cap, shape, then
 /// [`RunSpec::validate`], and the run id must be the one asked for.
 pub fn decode_spec(bytes: &[u8], run: &str) -> Result<RunSpec, BadSpec> {
-    let spec: RunSpec = parse(bytes, SPEC_BYTES_MAX).map_err(|r| {
-        BadSpec::new(
-            r,
-            match r {
-                Reject::TooLarge => format!("{} bytes, over {SPEC_BYTES_MAX}", bytes.len()),
-                _ => "not a run spec of this protocol".to_owned(),
-            },
-        )
+    let wire: crate::spec_form::WireSpec = parse(bytes, SPEC_BYTES_MAX).map_err(|r| {
+        // A spec of another version has another shape: say which version it is.
+        #[derive(Deserialize)]
+        struct Versioned {
+            v: u32,
+        }
+        let other = (r != Reject::TooLarge)
+            .then(|| serde_json::from_slice::<Versioned>(bytes).ok())
+            .flatten()
+            .filter(|x| x.v != PROTOCOL_VERSION);
+        match other {
+            Some(x) => BadSpec::new(
+                Reject::Version,
+                format!(
+                    "protocol version {} (this build speaks {PROTOCOL_VERSION})",
+                    x.v
+                ),
+            ),
+            None => BadSpec::new(
+                r,
+                match r {
+                    Reject::TooLarge => format!("{} bytes, over {SPEC_BYTES_MAX}", bytes.len()),
+                    _ => "not a run spec of this protocol".to_owned(),
+                },
+            ),
+        }
     })?;
+    let spec = RunSpec::try_from(wire).map_err(|e| BadSpec::new(Reject::Invalid, e.to_string()))?;
     spec.validate()?;
     if spec.run != run {
         return Err(BadSpec::new(

@@ -29,21 +29,21 @@ fn unhex(text: &str) -> Vec<u8> {
         .collect()
 }
 
-/// The document's examples are of protocol version 4.
+/// The document's examples are of protocol version 5.
 #[test]
-fn the_examples_are_of_protocol_version_4() {
-    assert_eq!(PROTOCOL_VERSION, 4);
+fn the_examples_are_of_protocol_version_5() {
+    assert_eq!(PROTOCOL_VERSION, 5);
 }
 
 // Worked examples, as docs/PLANT-PROTOCOL.md section 3 prints them (grouped by field).
-const PROMPT_HEX: &str = "00 04 ac02 9a9999999999b93f";
-const STEP_HEX: &str = "01 04 ac02 9a9999999999b93f \
+const PROMPT_HEX: &str = "00 05 ac02 9a9999999999b93f";
+const STEP_HEX: &str = "01 05 ac02 9a9999999999b93f \
                         02 0000000000000000 000000000000d8bf \
                         02 0000000000000000 000000000000d0bf \
                         000000000000f83f 01 00";
-const REWARD_HEX: &str = "04 ac02 01 00000000000006c0";
-const ACTION_HEX: &str = "04 ad02 01 000000000000e43f 000000000000e03f 01 01";
-const GOSSIP_HEX: &str = "04 ad02 01 01 05 000000000000f03f 000000000000e0bf \
+const REWARD_HEX: &str = "05 ac02 01 00000000000006c0";
+const ACTION_HEX: &str = "05 ad02 01 000000000000e43f 000000000000e03f 01 01";
+const GOSSIP_HEX: &str = "05 ad02 01 01 05 000000000000f03f 000000000000e0bf \
                           0000000000000000 0000000000000040 9a9999999999b93f";
 
 fn prompt() -> PlantMsg {
@@ -193,23 +193,23 @@ fn the_payload_is_exactly_one_message_of_this_version() {
     let mut unknown = unhex(PROMPT_HEX);
     unknown[0] = 2;
     assert_eq!(decode_plant(&unknown, 2), Err(Reject::Malformed));
-    // Version 3: the second byte.
+    // Version 4 (the previous one): the second byte.
     let mut old = unhex(PROMPT_HEX);
-    old[1] = 3;
+    old[1] = 4;
     assert_eq!(decode_plant(&old, 2), Err(Reject::Version));
     // A NaN state (f64 bits 0x7ff8000000000000).
-    let nan = unhex("00 04 ac02 000000000000f87f");
+    let nan = unhex("00 05 ac02 000000000000f87f");
     assert_eq!(decode_plant(&nan, 2), Err(Reject::NonFinite));
     // The size cap of the plant key: 64 + 26 N bytes (116 for N = 2).
     assert_eq!(decode_plant(&[0u8; 117], 2), Err(Reject::TooLarge));
     // A varint is read as such wherever it is, minimal or not: round 300 written in three
     // bytes instead of two still decodes (a plant should write the minimal form).
-    let padded = unhex("00 04 ac8200 9a9999999999b93f");
+    let padded = unhex("00 05 ac8200 9a9999999999b93f");
     assert_eq!(decode_plant(&padded, 2), Ok(prompt()));
 }
 
 /// The run spec of section 4's example, as `netmarl plant --run demo --n 3` serves it.
-const SPEC_JSON: &str = r#"{"v":4,"run":"demo","config":{"seed":1,"n":3,"phi":0.9,"sigma":0.1,"reward":"cost","critic":"compat","actor":"epg","weights":"uniform","mixing":"weighted","topology":"random","t0":1000.0,"critic_exponent":0.65,"actor_exponent":0.85,"theta_max":10.0,"step_rule":"scaled"},"timing":{"gossip_deadline_ms":400,"action_deadline_ms":1000,"period_ms":0,"start_timeout_ms":30000,"deadlines":"adaptive"},"checkpoint_every":100}"#;
+const SPEC_JSON: &str = r#"{"v":5,"run":"demo","agents":{"n":3,"state_dim":1,"action_dim":1,"seed":1,"sigma":0.1,"critic":"compat","actor":"epg","weights":"uniform","mixing":"weighted","topology":"random","t0":1000.0,"critic_exponent":0.65,"actor_exponent":0.85,"theta_max":10.0,"step_rule":"scaled"},"timing":{"gossip_deadline_ms":400,"action_deadline_ms":1000,"period_ms":0,"start_timeout_ms":30000,"deadlines":"adaptive"},"checkpoint_every":100,"plant":{"model":"paper","phi":0.9,"reward":"cost"}}"#;
 
 fn demo_spec() -> RunSpec {
     RunSpec {
@@ -255,16 +255,59 @@ fn the_example_spec_is_what_the_plant_serves_and_what_agents_accept() {
 }
 
 /// Section 4's notes on the JSON forms: the optional fields and their defaults, the
-/// edge-list topology, the trimmed mixing rule, and that unknown fields are refused.
+/// edge-list topology, the trimmed mixing rule, the plant section (optional, any object,
+/// only the `paper` model parsed), the scalar dimensions, and that unknown fields and
+/// another version's shape are refused with the reason counted.
 #[test]
 fn spec_json_forms() {
     // Without the optional fields: `mixing` weighted, `clip_norm` none, `deadlines`
-    // adaptive, and `step_rule` paper (not the command line's default, scaled).
-    let minimal = r#"{"v":4,"run":"demo","config":{"seed":1,"n":3,"phi":0.9,"sigma":0.1,"reward":"cost","critic":"compat","actor":"epg","weights":"uniform","topology":"random","t0":1000.0,"critic_exponent":0.65,"actor_exponent":0.85,"theta_max":10.0},"timing":{"gossip_deadline_ms":400,"action_deadline_ms":1000,"period_ms":0,"start_timeout_ms":30000},"checkpoint_every":100}"#;
-    let spec = decode_spec(minimal.as_bytes(), "demo").unwrap();
-    let mut expected = demo_spec();
-    expected.config.step_rule = StepRule::Paper;
-    assert_eq!(spec, expected);
+    // adaptive, and no `plant` (phi and reward at their defaults, unused by agents).
+    let minimal = r#"{"v":5,"run":"demo","agents":{"n":3,"state_dim":1,"action_dim":1,"seed":1,"sigma":0.1,"critic":"compat","actor":"epg","weights":"uniform","topology":"random","t0":1000.0,"critic_exponent":0.65,"actor_exponent":0.85,"theta_max":10.0,"step_rule":"scaled"},"timing":{"gossip_deadline_ms":400,"action_deadline_ms":1000,"period_ms":0,"start_timeout_ms":30000},"checkpoint_every":100}"#;
+    assert_eq!(decode_spec(minimal.as_bytes(), "demo"), Ok(demo_spec()));
+
+    // A plant of your own describes itself as it likes; the agents take the same run.
+    let own = minimal.replace(
+        r#""checkpoint_every":100}"#,
+        r#""checkpoint_every":100,"plant":{"model":"rig-7","gains":[1,2],"site":"hall b"}}"#,
+    );
+    assert_eq!(decode_spec(own.as_bytes(), "demo"), Ok(demo_spec()));
+    // The paper model's section is parsed strictly into the simulator's phi and reward.
+    let paper = SPEC_JSON.replace(
+        r#""phi":0.9,"reward":"cost""#,
+        r#""phi":0.5,"reward":"paper-literal""#,
+    );
+    let got = decode_spec(paper.as_bytes(), "demo").unwrap();
+    assert_eq!(
+        (got.config.phi, got.config.reward),
+        (0.5, RewardSign::PaperLiteral)
+    );
+    for (bad, says) in [
+        (SPEC_JSON.replace(r#""phi":0.9,"#, ""), "model \"paper\""),
+        (
+            SPEC_JSON.replace(r#""reward":"cost""#, r#""reward":"cost","k":1"#),
+            "model \"paper\"",
+        ),
+        (SPEC_JSON.replace(r#""phi":0.9"#, r#""phi":1.5"#), "phi"),
+        (
+            SPEC_JSON.replace(
+                r#""plant":{"model":"paper","phi":0.9,"reward":"cost"}"#,
+                r#""plant":[1]"#,
+            ),
+            "expected an object, got an array",
+        ),
+        (
+            SPEC_JSON.replace(r#""state_dim":1"#, r#""state_dim":2"#),
+            "state_dim = 2",
+        ),
+        (
+            SPEC_JSON.replace(r#""action_dim":1"#, r#""action_dim":3"#),
+            "action_dim = 3",
+        ),
+    ] {
+        let e = decode_spec(bad.as_bytes(), "demo").unwrap_err();
+        assert_eq!(e.reason, Reject::Invalid, "{bad}: {e}");
+        assert!(e.to_string().contains(says), "{e} does not say {says:?}");
+    }
 
     let mut forms = demo_spec();
     forms.config.topology = TopologySpec::Edges(vec![(0, 1), (1, 2)]);
@@ -280,13 +323,34 @@ fn spec_json_forms() {
     assert!(text.contains(r#""clip_norm":5.0"#), "{text}");
     assert_eq!(decode_spec(text.as_bytes(), "demo"), Ok(forms));
 
-    // A field the spec does not have (a plant describing itself) is refused.
-    let extra = SPEC_JSON.replace(
-        r#""checkpoint_every":100"#,
-        r#""checkpoint_every":100,"x":1"#,
+    // A field the agents' part or the spec does not have is refused.
+    for extra in [
+        SPEC_JSON.replace(
+            r#""checkpoint_every":100"#,
+            r#""checkpoint_every":100,"x":1"#,
+        ),
+        SPEC_JSON.replace(r#""n":3,"#, r#""n":3,"phi":0.9,"#),
+    ] {
+        assert_eq!(
+            decode_spec(extra.as_bytes(), "demo").map_err(|e| e.reason),
+            Err(Reject::Malformed),
+            "{extra}"
+        );
+    }
+    // A spec of version 4 (one `config` holding the plant's fields too) is another
+    // version, and says so.
+    let v4 = r#"{"v":4,"run":"demo","config":{"seed":1,"n":3,"phi":0.9},"timing":{},"checkpoint_every":100}"#;
+    let e = decode_spec(v4.as_bytes(), "demo").unwrap_err();
+    assert_eq!(e.reason, Reject::Version);
+    assert!(
+        e.to_string()
+            .contains("protocol version 4 (this build speaks 5)"),
+        "{e}"
     );
+    // Without a step rule the spec is incomplete (version 4 defaulted it to the paper's).
+    let no_rule = SPEC_JSON.replace(r#","step_rule":"scaled""#, "");
     assert_eq!(
-        decode_spec(extra.as_bytes(), "demo").map_err(|e| e.reason),
+        decode_spec(no_rule.as_bytes(), "demo").map_err(|e| e.reason),
         Err(Reject::Malformed)
     );
 }

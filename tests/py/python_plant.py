@@ -152,7 +152,7 @@ def check_wire(a):
     if wire.decode_plant(v["STEP"])["actions"] != [0.0, -0.375] or wire.decode_reward(v["REWARD"])["agent"] != 1:
         sys.exit("FAIL: netmarl_wire decodes the Rust Step or reward differently")
     for bad, reason in [(v["ACTION"] + b"\0", "malformed"), (v["ACTION"][:-1], "malformed"),
-                        (b"\x05" + v["ACTION"][1:], "version")]:
+                        (bytes([wire.PROTOCOL_VERSION + 1]) + v["ACTION"][1:], "version")]:
         try:
             wire.decode_action(bad, 1, 2)
             sys.exit(f"FAIL: netmarl_wire accepted a {reason} action")
