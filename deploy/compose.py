@@ -15,16 +15,40 @@ main jitter of a plant on a 20 ms clock (tick p99 20.7-23.8 ms over 13 windows, 
 with checks every 60 s). Nothing here waits on the health status: `up.sh`, the chaos suite
 and the tests read the services' HTTP. The dashboard is published on 127.0.0.1 only.
 
-With --secure, every endpoint is QUIC and every service mounts the key set of
-`netmarl keys --mount /keys` (written next to the compose file, in ./keys) read-only on
-/keys and starts with `--zenoh-config /keys/<role>.json5`: mutual TLS, user/password and
-the run's default-deny ACL (docs/SECURITY.md).
+With --secure, every endpoint is QUIC and every service mounts, read-only on /keys, its
+own files of the key set of `netmarl keys --mount /keys` (written next to the compose
+file, in ./keys; `role_files` below) and starts with `--zenoh-config /keys/<role>.json5`:
+mutual TLS, user/password and the run's default-deny ACL, and HTTP reads (`/state`,
+`/metrics`, the dashboard) that need the run's reader token, which no container holds
+(docs/SECURITY.md).
+
+With --plant python, the `plant` service is the Python plant (examples/plant-python/plant.py,
+image netmarl-plant-py:local from deploy/build-python-image.sh) at the same name, address
+and endpoint, serving the run spec `netmarl spec` writes beside the compose file (plain
+mode only). NETMARL_SUBNET (default 172.28.0) moves the single-site network, for a second
+stack beside the default one.
 """
 
 import argparse
+import json
+import os
+import re
+import subprocess
 import sys
 
-SUBNET = "172.28.0"
+SUBNET = os.environ.get("NETMARL_SUBNET", "172.28.0")
+if not re.fullmatch(r"\d{1,3}\.\d{1,3}\.\d{1,3}", SUBNET):
+    sys.exit(f"error: NETMARL_SUBNET={SUBNET!r}: want the first three octets of a /24, e.g. 172.29.0")
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# The Python plant has no HTTP: its healthcheck is a zenoh client on loopback asking the
+# plant's spec queryable (what every agent asks first).
+PY_HEALTH = (
+    "import sys, zenoh; c = zenoh.Config(); c.insert_json5('mode', '\"client\"'); "
+    "c.insert_json5('connect/endpoints', '[\"tcp/127.0.0.1:7447\"]'); "
+    "c.insert_json5('scouting/multicast/enabled', 'false'); s = zenoh.open(c); "
+    "ok = any(r.ok is not None for r in s.get('netmarl/{run}/spec', timeout=2.0)); "
+    "s.close(); sys.exit(0 if ok else 1)")
 
 
 def ip(service):
@@ -35,21 +59,37 @@ def ip(service):
     return f"{SUBNET}.{20 + int(service.split('-')[1])}"
 
 
-def service(name, command, volume, extra="", secure=False, nets=None):
+def role_files(role):
+    """The files of the key set a role's container mounts, and nothing else (the same
+    list as protocol::secure::Role::files): the CA certificate, the manifest, the HTTP
+    reader token's digest, the role's own certificate, key and config, and its dictionary
+    (the dashboard has none: nobody dials it). Never another role's key, never the reader
+    token itself: a curious agent's container holds only what agent i needs."""
+    files = ["ca.cert.pem", "keys.json", "http.sha256",
+             f"{role}.cert.pem", f"{role}.key.pem", f"{role}.json5"]
+    if role != "dashboard":
+        files.append(f"{role}.dict")
+    return files
+
+
+def service(name, command, volume, extra="", secure=False, nets=None, image="netmarl:local",
+            health=None, mounts=()):
     if secure:
         command = command + ["--zenoh-config", f"/keys/{name}.json5"]
     cmd = "\n".join(f"      - {c!r}" for c in command)
     nets = "".join(f"      {net}:\n        ipv4_address: {addr}\n"
                    for net, addr in (nets or {"netmarl": ip(name)}).items())
-    keys = "      - ./keys:/keys:ro\n" if secure else ""
+    keys = "".join(f"      - ./keys/{f}:/keys/{f}:ro\n" for f in role_files(name)) if secure else ""
     vol = f"    volumes:\n      - {volume}:/data\n" if volume else ""
+    vol += "".join(f"      - {m}\n" for m in mounts)
     if volume and secure:
         vol = vol + keys
         keys = ""
     elif secure:
         keys = "    volumes:\n" + keys
+    test = json.dumps(health or ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"])
     return f"""  {name}:
-    image: netmarl:local
+    image: {image}
     init: true
     restart: unless-stopped
     stop_grace_period: 20s
@@ -57,7 +97,7 @@ def service(name, command, volume, extra="", secure=False, nets=None):
 {cmd}
 {vol}{keys}    networks:
 {nets}    healthcheck:
-      test: ["CMD", "/netmarl", "healthcheck", "127.0.0.1:8080"]
+      test: {test}
       interval: 30s
       timeout: 3s
       retries: 3
@@ -131,6 +171,40 @@ def two_sites(a):
     return "\n".join(out)
 
 
+def python_plant(a):
+    """The `plant` service as the Python plant (--plant python): the run spec the Rust
+    plant's flags above make (`netmarl spec` with the same --n, --topology,
+    --checkpoint-every and --start-timeout-ms; plant.py has no such flags, it serves a
+    spec file), written beside the compose file and mounted read-only; the plant's state
+    file on its /data volume (saved every checkpoint_every rounds and on SIGTERM, resumed
+    on a restart)."""
+    if a.out == "-":
+        sys.exit("error: --plant python writes the run spec beside the compose file: give --out FILE")
+    binary = os.environ.get("NETMARL_BIN", os.path.join(ROOT, "target", "release", "netmarl"))
+    name = f"plant-spec.n{a.n}.json"
+    try:
+        spec = subprocess.run(
+            [binary, "spec", "--n", str(a.n), "--topology", a.topology,
+             "--checkpoint-every", str(a.checkpoint_every), "--start-timeout-ms", "60000"],
+            check=True, capture_output=True, text=True).stdout
+    except (OSError, subprocess.CalledProcessError) as e:
+        sys.exit(f"error: `{binary} spec` failed ({e}): build it first (deploy/build-image.sh), or set NETMARL_BIN")
+    sys.path.insert(0, os.path.join(ROOT, "examples", "plant-python"))
+    import netmarl_wire  # the plant's codec (no dependency): the protocol version it speaks
+    v = json.loads(spec)["v"]
+    if v != netmarl_wire.PROTOCOL_VERSION:
+        sys.exit(f"error: `netmarl spec` writes protocol version {v}, examples/plant-python "
+                 f"speaks {netmarl_wire.PROTOCOL_VERSION}: the Python plant would refuse the spec")
+    run = json.loads(spec)["run"]
+    with open(os.path.join(os.path.dirname(os.path.abspath(a.out)), name), "w") as f:
+        f.write(spec)
+    cmd = ["python3", "/plant/plant.py", "--spec", "/spec.json", "--listen", "tcp/0.0.0.0:7447",
+           "--state-file", "/data/plant-state.json"]
+    return service("plant", cmd, "plant-data", image="netmarl-plant-py:local",
+                   health=["CMD", "python3", "-c", PY_HEALTH.format(run=run)],
+                   mounts=[f"./{name}:/spec.json:ro"])
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=8, help="agents (default 8)")
@@ -150,9 +224,16 @@ def main():
                     help="QUIC endpoints and the key set in ./keys (netmarl keys --mount /keys)")
     ap.add_argument("--sites", type=int, choices=[1, 2], default=1,
                     help="2: two sites, one netmarl router each, linked by a WAN network (gossip discovery inside a site)")
+    ap.add_argument("--plant", choices=["rust", "python"], default="rust",
+                    help="python: the `plant` service is examples/plant-python/plant.py "
+                         "(image netmarl-plant-py:local; plain mode only)")
     a = ap.parse_args()
     if not 2 <= a.n <= 200:
         sys.exit("error: --n must be between 2 and 200")
+    if a.plant == "python" and (a.sites == 2 or a.secure or a.discovery != "off" or a.lossy_lane
+                                or a.period_ms):
+        sys.exit("error: --plant python is plain mode only: it takes none of --secure, --sites 2, "
+                 "--discovery, --lossy-lane, --period-ms")
     if a.sites == 2:
         if a.secure or a.discovery != "off" or a.lossy_lane:
             sys.exit("error: --sites 2 takes none of --secure, --discovery, --lossy-lane")
@@ -166,12 +247,13 @@ def main():
     t = "quic" if a.secure else "tcp"
     flag = ((" --secure" if a.secure else "") + (f" --period-ms {a.period_ms}" if a.period_ms else "")
             + (f" --lossy-lane {a.lossy_lane}" if a.lossy_lane else "")
-            + (f" --discovery {a.discovery}" if a.discovery != "off" else ""))
+            + (f" --discovery {a.discovery}" if a.discovery != "off" else "")
+            + (" --plant python" if a.plant == "python" else ""))
     disc = ["--discovery", a.discovery] if a.discovery != "off" else []
     lane = ["--lossy-lane", a.lossy_lane] if a.lossy_lane else []
     out = [f"# Generated by deploy/compose.py --n {a.n}{flag}: edit the generator, not this file.",
            'version: "2.4"', "services:"]
-    out.append(service("plant", [
+    out.append(python_plant(a) if a.plant == "python" else service("plant", [
         "plant", "--n", str(a.n), "--topology", a.topology,
         "--checkpoint-every", str(a.checkpoint_every),
         *(["--period-ms", str(a.period_ms)] if a.period_ms else []),

@@ -2,12 +2,15 @@
 # Brings the compose deployment up: builds netmarl:local (deploy/build-image.sh),
 # writes the compose file for N agents (default 8) and a dashboard token, starts the
 # stack and waits until the dashboard reports every agent alive and the run advancing.
-# Usage: deploy/up.sh [N] [--secure] [--period-ms P] [--lossy-lane on|off] [--discovery gossip|multicast] [--sites 2]
-# (deploy/down.sh [N] [--secure | --sites 2] removes it, volumes included).
+# Usage: deploy/up.sh [N] [--secure] [--period-ms P] [--lossy-lane on|off] [--discovery gossip|multicast] [--sites 2] [--plant python]
+# (deploy/down.sh [N] [--secure | --sites 2 | --plant python] removes it, volumes included).
+# --plant python: the plant service is the Python plant (examples/plant-python, image
+# netmarl-plant-py:local from deploy/build-python-image.sh); plain mode only.
 # --period-ms P: the plant ticks every P ms (clock mode). --lossy-lane: every role's
 # `--lossy-lane` (default: the binary's, off). --secure: a fresh key set (netmarl keys) in
 # generated/keys, QUIC endpoints, every service on its role's config (mutual TLS,
-# user/password, default-deny ACL). --sites 2: two sites (a docker network each), one
+# user/password, default-deny ACL, HTTP reads behind the reader token
+# generated/keys/http.token, each container mounting only its own files). --sites 2: two sites (a docker network each), one
 # `netmarl router` per site and a WAN network between the routers only; every role dials
 # its site's router and finds its site's peers by gossip (plant and dashboard at site a).
 set -euo pipefail
@@ -18,7 +21,8 @@ PERIOD=0
 LANE=""
 DISC=off
 SITES=1
-USAGE="usage: deploy/up.sh [N] [--secure] [--period-ms P] [--lossy-lane on|off] [--discovery gossip|multicast] [--sites 2]"
+PLANT=rust
+USAGE="usage: deploy/up.sh [N] [--secure] [--period-ms P] [--lossy-lane on|off] [--discovery gossip|multicast] [--sites 2] [--plant python]"
 while [ $# -gt 0 ]; do
   case "$1" in
     --secure) SECURE=1 ;;
@@ -34,21 +38,32 @@ while [ $# -gt 0 ]; do
     --sites)
       [ $# -ge 2 ] && { [ "$2" = 1 ] || [ "$2" = 2 ]; } || { echo "$USAGE" >&2; exit 2; }
       SITES="$2"; shift ;;
+    --plant)
+      [ $# -ge 2 ] && { [ "$2" = rust ] || [ "$2" = python ]; } || { echo "$USAGE" >&2; exit 2; }
+      PLANT="$2"; shift ;;
     ''|*[!0-9]*) echo "$USAGE" >&2; exit 2 ;;
     *) N="$1" ;;
   esac
   shift
 done
+if [ "$PLANT" = python ]; then
+  { [ "$SECURE" = 0 ] && [ "$SITES" = 1 ] && [ "$DISC" = off ] && [ -z "$LANE" ] && [ "$PERIOD" = 0 ]; } \
+    || { echo "error: --plant python is plain mode only: it takes none of --secure, --sites 2, --discovery, --lossy-lane, --period-ms" >&2; exit 2; }
+fi
 PROJECT="${NETMARL_PROJECT:-netmarl}"
 PORT="${NETMARL_DASHBOARD_PORT:-18000}"
 command -v docker >/dev/null || { echo "error: docker not found" >&2; exit 1; }
 command -v docker-compose >/dev/null || { echo "error: docker-compose not found (apt-get install docker-compose)" >&2; exit 1; }
 ./build-image.sh
+[ "$PLANT" = python ] && ./build-python-image.sh
 mkdir -p generated
 FILE="generated/docker-compose.n$N.yml"
 LANE_ARGS=()
 [ -n "$LANE" ] && LANE_ARGS=(--lossy-lane "$LANE")
-if [ "$SITES" = 2 ]; then
+if [ "$PLANT" = python ]; then
+  FILE="generated/docker-compose.python.n$N.yml"
+  ./compose.py --n "$N" --port "$PORT" --plant python --out "$FILE"
+elif [ "$SITES" = 2 ]; then
   { [ "$SECURE" = 0 ] && [ "$DISC" = off ] && [ -z "$LANE" ]; } || { echo "error: --sites 2 takes none of --secure, --discovery, --lossy-lane" >&2; exit 2; }
   FILE="generated/docker-compose.sites2.n$N.yml"
   ./compose.py --n "$N" --port "$PORT" --sites 2 --period-ms "$PERIOD" --out "$FILE"
@@ -78,14 +93,19 @@ if [ ! -s generated/dashboard.token ]; then
   head -c 16 /dev/urandom | od -An -tx1 | tr -d ' \n' > generated/dashboard.token
 fi
 printf 'NETMARL_DASHBOARD_TOKEN=%s\n' "$(cat generated/dashboard.token)" > generated/env
-echo "up: $FILE (project $PROJECT, N = $N$([ "$SECURE" = 1 ] && echo ', secure')$([ "$PERIOD" != 0 ] && echo ", clock $PERIOD ms")$([ "$SITES" = 2 ] && echo ', two sites'))"
+echo "up: $FILE (project $PROJECT, N = $N$([ "$SECURE" = 1 ] && echo ', secure')$([ "$PERIOD" != 0 ] && echo ", clock $PERIOD ms")$([ "$SITES" = 2 ] && echo ', two sites')$([ "$PLANT" = python ] && echo ', Python plant'))"
 docker-compose -p "$PROJECT" -f "$FILE" --env-file generated/env up -d --remove-orphans
 echo "up: waiting for the dashboard to see $N agents alive and the run advancing"
-python3 - "$PORT" "$N" "$PROJECT" <<'PY'
+# Secure: the dashboard's reads need the run's HTTP reader token (generated/keys/http.token).
+READER=""
+[ "$SECURE" = 1 ] && READER="$(pwd)/generated/keys/http.token"
+python3 - "$PORT" "$N" "$PROJECT" "$READER" <<'PY'
 import json, subprocess, sys, time, urllib.request
-port, n, project = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+port, n, project, reader = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4]
+headers = {"Authorization": "Bearer " + open(reader).read().strip()} if reader else {}
 def get(path):
-    return json.load(urllib.request.urlopen(f"http://127.0.0.1:{port}/api/v1/{path}", timeout=2))
+    req = urllib.request.Request(f"http://127.0.0.1:{port}/api/v1/{path}", headers=headers)
+    return json.load(urllib.request.urlopen(req, timeout=2))
 start = time.time()
 deadline, first, restarted = start + 180, None, set()
 while time.time() < deadline:
@@ -117,4 +137,8 @@ while time.time() < deadline:
     time.sleep(1)
 sys.exit("error: the stack did not become healthy within 180 s (docker-compose logs)")
 PY
-echo "dashboard: http://127.0.0.1:$PORT/   token: deploy/generated/dashboard.token"
+echo "dashboard: http://127.0.0.1:$PORT/   token (pause/resume): deploy/generated/dashboard.token"
+if [ "$SECURE" = 1 ]; then
+  echo "secure: every HTTP read (/state, /metrics, the dashboard) needs the reader token deploy/generated/keys/http.token"
+  echo "  (Authorization: Bearer <token>; a browser asks: any user, the token as password); no container holds it"
+fi

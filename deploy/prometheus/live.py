@@ -11,7 +11,11 @@ measures the time from the kill until the alert is firing, which must be within 
 window plus two scrape intervals (by the intervals, at most one scrape interval + the 2 s
 scrape timeout + one 1 s rule evaluation + `for` = 38 s). The agent is started again at the end.
 
-Usage: deploy/prometheus/live.py [--project netmarl] [--n 8] [--agent 3] [--json FILE]
+With --token-file (a secure stack: deploy/up.sh N --secure), every scrape job carries
+the run's HTTP reader token (`authorization: {credentials_file: ...}`), the only way to
+read a secure role's /metrics.
+
+Usage: deploy/prometheus/live.py [--project netmarl] [--n 8] [--agent 3] [--token-file F] [--json FILE]
 """
 
 import argparse
@@ -80,6 +84,18 @@ def write_targets(dir_, services):
     return jobs
 
 
+def with_token(conf, token_file):
+    """prometheus.yml with `authorization: {credentials_file: token_file}` in every job."""
+    out = []
+    for line in conf.splitlines():
+        out.append(line)
+        if line.startswith("  - job_name: "):
+            out.append(f"    authorization: {{credentials_file: {token_file}}}")
+    added = sum(line.startswith("    authorization: ") for line in out)
+    assert added == conf.count("\n  - job_name: ") > 0, "one authorization per job"
+    return "\n".join(out) + "\n"
+
+
 def query(expr):
     url = f"http://127.0.0.1:{PORT}/api/v1/query?" + urllib.parse.urlencode({"query": expr})
     with urllib.request.urlopen(url, timeout=5) as r:
@@ -113,6 +129,7 @@ def main():
     ap.add_argument("--project", default="netmarl")
     ap.add_argument("--n", type=int, default=8)
     ap.add_argument("--agent", type=int, default=3, help="the agent to kill")
+    ap.add_argument("--token-file", help="the run's HTTP reader token (a secure stack's http.token)")
     ap.add_argument("--json")
     a = ap.parse_args()
     if not shutil.which("prometheus"):
@@ -131,6 +148,14 @@ def main():
     tmp = tempfile.mkdtemp(prefix="netmarl-prometheus-")
     for name in ("prometheus.yml", "rules.yml"):
         shutil.copy(f"{HERE}/{name}", tmp)
+    if a.token_file:
+        # Every job presents the reader token as a bearer token (Prometheus reads the file
+        # at each scrape, so a regenerated key set needs no reload).
+        token = os.path.abspath(a.token_file)
+        if not os.path.isfile(token):
+            sys.exit(f"error: --token-file {token}: no such file")
+        with open(f"{tmp}/prometheus.yml", "w") as f:
+            f.write(with_token(conf, token))
     jobs = write_targets(tmp, services)
     server = subprocess.Popen(["prometheus", f"--config.file={tmp}/prometheus.yml",
                                f"--storage.tsdb.path={tmp}/data", f"--web.listen-address=127.0.0.1:{PORT}"],
@@ -138,7 +163,7 @@ def main():
                               start_new_session=True)
     victim = f"agent-{a.agent}"
     cid = services[victim][0]
-    report = {"targets": {j: len(e) for j, e in jobs.items()}}
+    report = {"targets": {j: len(e) for j, e in jobs.items()}, "bearer_token": bool(a.token_file)}
     try:
         targets = sum(len(e) for e in jobs.values())
         wait_until(f"all {targets} targets up", 60, lambda: scalar("count(up == 1)") == targets)

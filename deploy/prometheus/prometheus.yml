@@ -6,6 +6,9 @@
 # running compose stack (each container's address on its network and the port of its
 # --http, with `role` and `agent` labels). Elsewhere, write the same files by hand:
 # [{"targets": ["10.0.0.5:8080"], "labels": {"role": "agent", "agent": "0"}}].
+# A secure run (netmarl keys) answers 401 without its HTTP reader token: add to every job
+#   authorization: {credentials_file: /path/to/keys/http.token}
+# (live.py --token-file does; docs/OPERATIONS.md, "Secure runs").
 global:
   scrape_interval: 5s
   # Rules every second and a 2 s scrape timeout: an agent killed is seen down within one
