@@ -65,6 +65,13 @@ def default_spec(run, n, seed):
     }
 
 
+def require_version(spec):
+    """Exits unless `spec` is of the protocol version this plant speaks (before any field
+    of it is read: another version has another shape)."""
+    if spec.get("v") != wire.PROTOCOL_VERSION:
+        sys.exit(f"error: spec version {spec.get('v')}, this plant speaks {wire.PROTOCOL_VERSION}")
+
+
 def paper_parameters(spec):
     """`phi` and the reward sign of the paper's plant: from a `"model": "paper"` plant
     section, else the Rust plant's defaults."""
@@ -138,6 +145,7 @@ class ReplayPlant:
             lines = [json.loads(line) for line in f if line.strip()]
         head = lines[0]
         self.spec, self.s = head["spec"], head["s0"]
+        require_version(self.spec)
         self.rows = [r for r in lines[1:] if "round" in r]
         self.n = self.spec["agents"]["n"]
         self.mismatches = []
@@ -479,15 +487,12 @@ def main():
                 spec = json.load(f)
         else:
             spec = default_spec(args.run, args.n or 5, args.seed)
-        if spec.get("v") != wire.PROTOCOL_VERSION:
-            sys.exit(f"error: spec version {spec.get('v')}, this plant speaks {wire.PROTOCOL_VERSION}")
+        require_version(spec)
         c = spec["agents"]
         if c.get("state_dim") != 1 or c.get("action_dim") != 1:
             sys.exit("error: this plant has a scalar state and scalar actions (state_dim = action_dim = 1)")
         phi, reward = paper_parameters(spec)
         physics = PaperPlant(c["n"], phi, reward, c["seed"])
-    if spec.get("v") != wire.PROTOCOL_VERSION:
-        sys.exit(f"error: spec version {spec.get('v')}, this plant speaks {wire.PROTOCOL_VERSION}")
     if args.j0:
         if args.replay:
             sys.exit("error: --j0 is the paper's plant's; a replay has no dynamics of its own")
