@@ -1,5 +1,6 @@
 //! Criterion benchmarks: one networked-simulator step at N = 5, 20, 100 for both critic
-//! presets, and the replicate experiment as a whole (a reduced size, every job kind).
+//! presets, the replicate experiment as a whole (a reduced size, every job kind), and the
+//! RBF exponential against the one it replaced (`wide`'s degree-13 polynomial).
 //!
 //! Run with `cargo bench -p marl-core`; CI runs `cargo bench -p marl-core -- --test`
 //! (each benchmark once) so they cannot rot.
@@ -88,5 +89,34 @@ fn replicate_whole(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, simulator_step, replicate_whole);
+/// The paper critic's E(s) at N = 100: 5,050 RBF arguments, exponentiated four lanes at
+/// a time by marl-core's table-driven `exp` and by `wide`'s polynomial `exp`.
+fn exponential(c: &mut Criterion) {
+    let args: Vec<f64> = (0..5050)
+        .map(|k| -5.0 * ((k as f64 * 0.37) % 3.0).powi(2))
+        .collect();
+    let mut group = c.benchmark_group("exp of 5050 RBF arguments");
+    group.bench_function("marl-core (table, degree 4)", |b| {
+        let mut xs = args.clone();
+        b.iter(|| {
+            xs.copy_from_slice(&args);
+            marl_core::features::exp_in_place(black_box(&mut xs));
+            black_box(xs[17])
+        })
+    });
+    group.bench_function("wide f64x4::exp (degree 13)", |b| {
+        let mut xs = args.clone();
+        b.iter(|| {
+            xs.copy_from_slice(&args);
+            for x in black_box(&mut xs).chunks_exact_mut(4) {
+                let e = wide::f64x4::from([x[0], x[1], x[2], x[3]]).exp().to_array();
+                x.copy_from_slice(&e);
+            }
+            black_box(xs[17])
+        })
+    });
+    group.finish();
+}
+
+criterion_group!(benches, simulator_step, replicate_whole, exponential);
 criterion_main!(benches);

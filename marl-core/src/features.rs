@@ -1,15 +1,23 @@
 //! Gaussian radial basis functions, the only feature primitive of the paper.
 //!
-//! Every RBF value of a run goes through one exponential, [`exp`]: `wide`'s polynomial
-//! `exp` (Cody–Waite reduction by ln 2, a degree-13 Taylor polynomial), evaluated four
-//! lanes at a time by [`rbf_into`] and one lane at a time by [`rbf`]. Both evaluate the
-//! same operations, so a value has the same bits whichever path computed it (tested), and
-//! with no fused multiply-add in the default target it has the same bits on every x86-64
-//! machine. Its error against the correctly rounded `f64::exp` on the arguments an RBF can
-//! take (`[-745, 0]`) is at most 2 ulp (measured over 10^6 arguments by the test below;
-//! results below `exp(-708.39)`, subnormal or zero in `f64::exp`, are 0).
+//! Every RBF value of a run goes through one exponential, [`exp`], evaluated four lanes at
+//! a time by [`rbf_into`] and [`exp_in_place`] and one lane at a time by [`rbf`]. All paths
+//! run the same operations ([`exp4`]), so a value has the same bits whichever path
+//! computed it (tested), and with no fused multiply-add in the default target it has the
+//! same bits on every x86-64 machine.
+//!
+//! The exponential is table-driven: `x = (256 m + j) ln2/256 + r` with `|r| <= ln2/512`,
+//! so `e^x = 2^m * 2^(j/256) * e^r`, with `2^(j/256)` from a 256-entry table (each entry
+//! the nearest double, `scripts/exp-table.py`) and `e^r - 1` from its degree-4 Taylor
+//! polynomial (truncation below 4e-17 relative on that interval). It is about twice as
+//! fast as the degree-13 polynomial of `wide` it replaced (docs/PERFORMANCE.md). Its error
+//! against the correctly rounded `f64::exp` on the arguments an RBF can take (`[-745, 0]`)
+//! is at most 2 ulp (measured over 10^6 arguments by the test below; results below
+//! `exp(-708.39)`, subnormal or zero in `f64::exp`, are 0).
 
-use wide::{f64x2, f64x4};
+use wide::{CmpGt, f64x4, u64x4};
+
+use crate::exp_table::EXP2_TABLE;
 
 /// Variance of every RBF of the paper (policy and critic features): 0.1.
 pub const RBF_VARIANCE: f64 = 0.1;
@@ -17,17 +25,50 @@ pub const RBF_VARIANCE: f64 = 0.1;
 /// The scale of the RBF exponent: `-(s - c)^2 * RBF_GAIN`.
 const RBF_GAIN: f64 = 1.0 / (2.0 * RBF_VARIANCE);
 
-/// `e^x`, the one-lane form of the exponential every RBF uses (see the module docs).
+/// `e^x` in four lanes: the exponential every RBF uses (see the module docs). Exact to
+/// 2 ulp on `(-708.39, 708.39)`; 0 at or below -708.39 and for NaN. Above 708.39 the
+/// result is not `e^x` (the exponent field overflows): RBF arguments are never positive.
+#[inline]
+pub fn exp4(x: f64x4) -> f64x4 {
+    // 256 / ln 2, and ln 2 / 256 split so that k * L_HI is exact for |k| < 2^35.
+    const INV_L: f64 = 256.0 / std::f64::consts::LN_2;
+    const L_HI: f64 = 0.693145751953125 / 256.0;
+    const L_LO: f64 = 1.428_606_820_309_417_3e-6 / 256.0;
+    // 1.5 * 2^52: adding it rounds to an integer held in the low mantissa bits.
+    const SHIFTER: f64 = 6_755_399_441_055_744.0;
+    let shifter = f64x4::splat(SHIFTER);
+    let kt = x * f64x4::splat(INV_L) + shifter;
+    let k = kt - shifter;
+    let r = x - k * f64x4::splat(L_HI);
+    let r = r - k * f64x4::splat(L_LO);
+    // e^r - 1 = r + r^2 (1/2 + r (1/6 + r/24)), |r| <= ln2/512 (+ rounding).
+    let q = r * f64x4::splat(1.0 / 24.0) + f64x4::splat(1.0 / 6.0);
+    let q = q * r + f64x4::splat(0.5);
+    let p = r + (r * r) * q;
+    // The low bits of kt's mantissa are k = 256 m + j (two's complement).
+    let kb: [u64; 4] = bytemuck::cast(kt);
+    let t = f64x4::from(kb.map(|b| f64::from_bits(EXP2_TABLE[(b & 255) as usize])));
+    let y = t + t * p;
+    // 2^m: (k - j) << 44 is m << 52 (the shifter's own bits shift out), added to y's
+    // exponent field; y is in (0.997, 2) and m >= -1022 on the accepted range, with
+    // j >= 4 where m = -1022, so the result stays normal.
+    let scale = (u64x4::from(kb) & u64x4::splat(!255)) << 44;
+    let out: f64x4 = bytemuck::cast(bytemuck::cast::<f64x4, u64x4>(y) + scale);
+    // 0 (all bits clear) where x <= -708.39 or x is NaN: one compare and one mask.
+    out & x.cmp_gt(f64x4::splat(-708.39))
+}
+
+/// `e^x`, the one-lane form of [`exp4`] (the same bits).
 #[inline]
 pub fn exp(x: f64) -> f64 {
-    f64x2::splat(x).exp().to_array()[0]
+    exp4(f64x4::splat(x)).to_array()[0]
 }
 
 /// `exp` of every entry of `xs`, in place, four lanes at a time (same bits as [`exp`]).
 pub fn exp_in_place(xs: &mut [f64]) {
     let mut x4 = xs.chunks_exact_mut(4);
     for x in &mut x4 {
-        let e = f64x4::from([x[0], x[1], x[2], x[3]]).exp().to_array();
+        let e = exp4(f64x4::from([x[0], x[1], x[2], x[3]])).to_array();
         x.copy_from_slice(&e);
     }
     for x in x4.into_remainder() {
@@ -63,7 +104,7 @@ pub fn rbf_into(s: f64, centres: &[f64], out: &mut [f64]) {
     let mut o4 = out.chunks_exact_mut(4);
     for (c, o) in (&mut c4).zip(&mut o4) {
         let d = sv - f64x4::from([c[0], c[1], c[2], c[3]]);
-        let e = (-(d * d) * gain).exp().to_array();
+        let e = exp4(-(d * d) * gain).to_array();
         o.copy_from_slice(&e);
     }
     for (c, o) in c4.remainder().iter().zip(o4.into_remainder()) {
@@ -117,6 +158,9 @@ mod tests {
         assert_eq!(exp(0.0), 1.0);
         assert_eq!(exp(-800.0), 0.0);
         assert_eq!(exp(f64::NEG_INFINITY), 0.0);
+        assert_eq!(exp(f64::NAN), 0.0);
+        assert!(ulps(exp(700.0), 700f64.exp()) <= 2);
+        assert!(ulps(exp(-708.3), (-708.3f64).exp()) <= 2);
         // Sums of the features of a 20-agent step are unchanged to 1e-15 relative.
         let centres: Vec<f64> = (0..100).map(|_| rng.random()).collect();
         let ours: f64 = centres.iter().map(|&c| rbf(0.4, c)).sum();
@@ -125,6 +169,20 @@ mod tests {
             .map(|&c| (-(0.4 - c) * (0.4 - c) * 5.0).exp())
             .sum();
         assert!((ours - std).abs() <= 1e-15 * std, "{ours} vs {std}");
+    }
+
+    #[test]
+    fn the_table_holds_two_to_the_j_over_256() {
+        for (j, &bits) in EXP2_TABLE.iter().enumerate() {
+            let exact = (j as f64 / 256.0).exp2();
+            assert!(ulps(f64::from_bits(bits), exact) <= 1, "entry {j}");
+        }
+        // Lanes are independent: four different arguments give each one's own value.
+        let xs = [-0.3, -700.0, 0.0, -12.5];
+        let four = exp4(f64x4::from(xs)).to_array();
+        for (x, e) in xs.iter().zip(four) {
+            assert_eq!(e.to_bits(), exp(*x).to_bits());
+        }
     }
 
     #[test]

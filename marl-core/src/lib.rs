@@ -18,6 +18,7 @@ pub mod consensus;
 pub mod critic;
 pub mod env;
 pub mod eval;
+mod exp_table;
 pub mod experiment;
 pub mod features;
 pub mod linalg;
