@@ -103,6 +103,10 @@ impl Default for SearchSpec {
 /// Pathwise (reparameterised) gradient of the common-random-numbers estimate of `J`
 /// with respect to every theta, by forward-mode differentiation through the dynamics.
 /// Returns `(J estimate, gradient)`, the gradient flattened agent-major.
+///
+/// Inside, every per-feature quantity is held feature-major (index `m * n + i`), so each
+/// pass over them is one contiguous loop over the agents that the compiler vectorises;
+/// only the sums over agents that feed the dynamics stay scalar, in agent order.
 fn pathwise_gradient(
     env: &Environment,
     sigma: f64,
@@ -114,65 +118,105 @@ fn pathwise_gradient(
     let dim = n * POLICY_FEATURES;
     let sign = env.reward.factor();
     let ks_sum: f64 = env.k.iter().map(|k| k[2]).sum();
-    let mut grad = vec![0.0; dim];
+    let inv_variance = 1.0 / RBF_VARIANCE;
+    let feature_major = |f: &dyn Fn(usize, usize) -> f64| -> Vec<f64> {
+        (0..dim).map(|x| f(x % n, x / n)).collect()
+    };
+    let centres = feature_major(&|i, m| env.policy_centres[i][m]);
+    let theta = feature_major(&|i, m| thetas[i][m]);
+    // Buffers of one step: the features, the state's sensitivity to theta, the gradient
+    // (summed without its constant factor `sign / n`, applied at the end); per agent, its
+    // mean, the mean's slope in s (times the variance) and the reward's derivative in its
+    // action.
+    let (mut psi, mut ds, mut grad) = (vec![0.0; dim], vec![0.0; dim], vec![0.0; dim]);
+    let (mut eta, mut deta, mut r_direct) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
     let mut value = 0.0;
     let per_step = n + 1;
-    let centres = env.policy_centres.as_flattened();
-    // Buffers of one step: every agent's features (one batch), their slopes in s, and
-    // the per-agent parts of the reward and drift derivatives.
-    let mut psis = vec![0.0; dim];
-    let mut r_direct = vec![0.0; n];
-    let mut ds = vec![0.0; dim];
+    // Before the last reset of the sensitivity at or before the burn-in, the sensitivity
+    // never reaches the gradient: those steps only move the state.
+    let track_from = match spec.horizon {
+        0 => 0,
+        h => spec.burn_in / h * h,
+    };
     for rollout in noise {
         let mut s = rollout[0];
-        ds.iter_mut().for_each(|d| *d = 0.0);
+        ds.fill(0.0);
         for step in 0..spec.burn_in + spec.steps {
             if spec.horizon > 0 && step % spec.horizon == 0 {
-                ds.iter_mut().for_each(|d| *d = 0.0);
+                ds.fill(0.0);
             }
             let z = &rollout[1 + step * per_step..1 + (step + 1) * per_step];
-            let counted = step >= spec.burn_in;
-            rbf_into(s, centres, &mut psis);
+            rbf_into(s, &centres, &mut psi);
+            if step < track_from {
+                eta.fill(0.0);
+                for (t, p) in theta.chunks_exact(n).zip(psi.chunks_exact(n)) {
+                    for (e, (t, p)) in eta.iter_mut().zip(t.iter().zip(p)) {
+                        *e += t * p;
+                    }
+                }
+                let drift_a = (0..n).fold(0.0, |d, i| d + env.b[i] * (eta[i] + sigma * z[i]));
+                s = env.phi * s.abs() + drift_a + env.noise_scale() * z[n];
+                continue;
+            }
+            // eta_i = theta_i . psi_i; d eta_i / ds = sum_m theta_im (c_im - s) psi_im / variance.
+            eta.fill(0.0);
+            deta.fill(0.0);
+            for ((t, p), c) in theta
+                .chunks_exact(n)
+                .zip(psi.chunks_exact(n))
+                .zip(centres.chunks_exact(n))
+            {
+                for ((e, de), (t, (p, c))) in eta
+                    .iter_mut()
+                    .zip(deta.iter_mut())
+                    .zip(t.iter().zip(p.iter().zip(c)))
+                {
+                    let tp = t * p;
+                    *e += tp;
+                    *de += tp * (c - s);
+                }
+            }
             let (mut r_coeff_s, mut s_coeff, mut drift_a, mut reward) = (0.0, 0.0, 0.0, 0.0);
             for i in 0..n {
-                let c = &env.policy_centres[i];
-                let psi = &psis[i * POLICY_FEATURES..(i + 1) * POLICY_FEATURES];
-                // d psi_m / ds = -(s - c_m) / variance * psi_m.
-                let deta: f64 = (0..POLICY_FEATURES)
-                    .map(|m| thetas[i][m] * (-(s - c[m]) / RBF_VARIANCE * psi[m]))
-                    .sum();
-                let eta: f64 = thetas[i].iter().zip(psi).map(|(t, p)| t * p).sum();
-                let a = eta + sigma * z[i];
+                let a = eta[i] + sigma * z[i];
+                let de = deta[i] * inv_variance;
                 let [k0, ka, ks] = env.k[i];
                 reward += k0 + ka * a * a + ks * s * s;
                 r_direct[i] = 2.0 * ka * a;
-                r_coeff_s += 2.0 * ka * a * deta;
-                s_coeff += env.b[i] * deta;
+                r_coeff_s += 2.0 * ka * a * de;
+                s_coeff += env.b[i] * de;
                 drift_a += env.b[i] * a;
+            }
+            let alpha = env.phi * s.signum() + s_coeff;
+            // The gradient takes this step's sensitivity, then the sensitivity moves on:
+            // one pass over both.
+            let counted = step >= spec.burn_in;
+            let coeff_ds = r_coeff_s + 2.0 * ks_sum * s;
+            for ((g, d), p) in grad
+                .chunks_exact_mut(n)
+                .zip(ds.chunks_exact_mut(n))
+                .zip(psi.chunks_exact(n))
+            {
+                if counted {
+                    for ((g, d), (p, r)) in g.iter_mut().zip(&*d).zip(p.iter().zip(&r_direct)) {
+                        *g += r * p + coeff_ds * d;
+                    }
+                }
+                for ((d, p), b) in d.iter_mut().zip(p).zip(&env.b) {
+                    *d = alpha * *d + b * p;
+                }
             }
             if counted {
                 value += sign * reward / n as f64;
-                let scale = sign / n as f64;
-                let coeff_ds = r_coeff_s + 2.0 * ks_sum * s;
-                for i in 0..n {
-                    for m in 0..POLICY_FEATURES {
-                        let idx = i * POLICY_FEATURES + m;
-                        grad[idx] += scale * (r_direct[i] * psis[idx] + coeff_ds * ds[idx]);
-                    }
-                }
-            }
-            let alpha = env.phi * s.signum() + s_coeff;
-            for i in 0..n {
-                for m in 0..POLICY_FEATURES {
-                    let idx = i * POLICY_FEATURES + m;
-                    ds[idx] = alpha * ds[idx] + env.b[i] * psis[idx];
-                }
             }
             s = env.phi * s.abs() + drift_a + env.noise_scale() * z[n];
         }
     }
     let count = (noise.len() * spec.steps) as f64;
-    (value / count, grad.into_iter().map(|g| g / count).collect())
+    let scale = sign / n as f64 / count;
+    let agent_major =
+        (0..dim).map(|x| scale * grad[(x % POLICY_FEATURES) * n + x / POLICY_FEATURES]);
+    (value / count, agent_major.collect())
 }
 
 /// Result of the direct search.
