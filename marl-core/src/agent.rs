@@ -292,7 +292,10 @@ impl Scratch {
                 ignored += 1
             }
         }
-        used.sort_unstable_by_key(|u| u.id);
+        // Senders usually arrive in id order (the simulator lists them so): no sort then.
+        if !used.is_sorted_by_key(|u| u.id) {
+            used.sort_unstable_by_key(|u| u.id);
+        }
         self.heard.clear();
         self.heard.extend(used.iter().map(|u| Heard {
             id: u.id,

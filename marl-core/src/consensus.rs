@@ -43,11 +43,13 @@ pub fn weights_into(
     heard: &[Heard],
     row: &mut Vec<(usize, f64)>,
 ) {
-    assert!(
+    // The invariants below hold by construction (`Agent::mix_with` builds `heard`); they
+    // are checked in debug builds, which every test runs, not in every release round.
+    debug_assert!(
         heard.windows(2).all(|w| w[0].id < w[1].id),
         "neighbours sorted and distinct"
     );
-    assert!(heard.iter().all(|h| h.id != me), "self is not a neighbour");
+    debug_assert!(heard.iter().all(|h| h.id != me), "self is not a neighbour");
     row.clear();
     // Self goes where its id sorts among the neighbours.
     let at = heard.partition_point(|h| h.id < me);
@@ -67,9 +69,11 @@ pub fn weights_into(
             row.insert(at, (me, 1.0 - off));
         }
     }
-    let sum: f64 = row.iter().map(|(_, c)| c).sum();
-    assert!((sum - 1.0).abs() < 1e-12, "row sums to {sum}");
-    assert!(
+    debug_assert!(
+        (row.iter().map(|(_, c)| c).sum::<f64>() - 1.0).abs() < 1e-12,
+        "row sums to 1"
+    );
+    debug_assert!(
         row.iter().all(|(_, c)| *c > 0.0 && c.is_finite()),
         "weights positive on the graph"
     );

@@ -131,13 +131,71 @@ pub fn axpy(out: &mut [f64], c: f64, v: &[f64]) {
 /// A consensus step in one pass over the coordinates: `out = sum_t c_t v_t` over `terms`
 /// in order (`terms[own]` is the agent's own vector), and, beside it, `||v_own - mean||²`
 /// with `mean = (sum_t v_t) * inv`, both sums taken in the order of `terms`.
+///
+/// Up to eight terms (an agent and seven neighbours: nearly every round of the paper's
+/// random graph) run in a loop unrolled for their count, with the coefficients splatted
+/// once; more run the general loop. Both take the same operations in the same order, so
+/// the result has the same bits either way (tested).
 pub fn mix_fused(out: &mut [f64], terms: &[(f64, &[f64])], own: usize, inv: f64) -> f64 {
-    let k = out.len();
     assert!(
         !terms.is_empty() && own < terms.len(),
         "own vector among the terms"
     );
-    assert!(terms.iter().all(|(_, v)| v.len() == k), "lengths differ");
+    assert!(
+        terms.iter().all(|(_, v)| v.len() == out.len()),
+        "lengths differ"
+    );
+    match terms.len() {
+        1 => mix_fixed::<1>(out, terms, own, inv),
+        2 => mix_fixed::<2>(out, terms, own, inv),
+        3 => mix_fixed::<3>(out, terms, own, inv),
+        4 => mix_fixed::<4>(out, terms, own, inv),
+        5 => mix_fixed::<5>(out, terms, own, inv),
+        6 => mix_fixed::<6>(out, terms, own, inv),
+        7 => mix_fixed::<7>(out, terms, own, inv),
+        8 => mix_fixed::<8>(out, terms, own, inv),
+        _ => mix_general(out, terms, own, inv),
+    }
+}
+
+/// [`mix_fused`] for exactly `T` terms (lengths checked by the caller).
+#[inline(always)]
+fn mix_fixed<const T: usize>(
+    out: &mut [f64],
+    terms: &[(f64, &[f64])],
+    own: usize,
+    inv: f64,
+) -> f64 {
+    let k = out.len();
+    let vs: [&[f64]; T] = std::array::from_fn(|t| &terms[t].1[..k]);
+    let cs: [f64x4; T] = std::array::from_fn(|t| f64x4::splat(terms[t].0));
+    let own_v = &terms[own].1[..k];
+    let m = f64x4::splat(inv);
+    let mut acc = f64x4::ZERO;
+    let full = k - k % 4;
+    let mut i = 0;
+    while i < full {
+        let v = load(vs[0], i);
+        let mut o = cs[0] * v;
+        let mut s = v;
+        for t in 1..T {
+            let v = load(vs[t], i);
+            o += cs[t] * v;
+            s += v;
+        }
+        out[i..i + 4].copy_from_slice(&o.to_array());
+        let d = load(own_v, i) - s * m;
+        acc += d * d;
+        i += 4;
+    }
+    let tail = mix_tail(out, terms, own, inv, full);
+    let a = acc.to_array();
+    ((a[0] + a[2]) + (a[1] + a[3])) + tail
+}
+
+/// [`mix_fused`] for any number of terms (lengths checked by the caller).
+fn mix_general(out: &mut [f64], terms: &[(f64, &[f64])], own: usize, inv: f64) -> f64 {
+    let k = out.len();
     let own_v = terms[own].1;
     let ((c0, v0), rest) = (terms[0], &terms[1..]);
     let (c0v, m) = (f64x4::splat(c0), f64x4::splat(inv));
@@ -158,8 +216,19 @@ pub fn mix_fused(out: &mut [f64], terms: &[(f64, &[f64])], own: usize, inv: f64)
         acc += d * d;
         i += 4;
     }
+    let tail = mix_tail(out, terms, own, inv, full);
+    let a = acc.to_array();
+    ((a[0] + a[2]) + (a[1] + a[3])) + tail
+}
+
+/// The coordinates from `from` on of [`mix_fused`], one at a time; returns their share
+/// of the squared distance.
+#[inline(always)]
+fn mix_tail(out: &mut [f64], terms: &[(f64, &[f64])], own: usize, inv: f64, from: usize) -> f64 {
+    let ((c0, v0), rest) = (terms[0], &terms[1..]);
+    let own_v = terms[own].1;
     let mut tail = 0.0;
-    for x in full..k {
+    for x in from..out.len() {
         let mut o = c0 * v0[x];
         let mut s = v0[x];
         for &(c, v) in rest {
@@ -170,8 +239,7 @@ pub fn mix_fused(out: &mut [f64], terms: &[(f64, &[f64])], own: usize, inv: f64)
         let d = own_v[x] - s * inv;
         tail += d * d;
     }
-    let a = acc.to_array();
-    ((a[0] + a[2]) + (a[1] + a[3])) + tail
+    tail
 }
 
 /// `out = w + alpha * x`, and how many entries of `out` are NaN or beyond `limit` in
@@ -230,7 +298,7 @@ mod tests {
             assert!(close(dist2_scaled(&a, &b, 0.25), ds));
 
             let out: Vec<f64> = w.iter().zip(&a).map(|(w, a)| w + 0.5 * a).collect();
-            for terms in [1, 2, 5, 19] {
+            for terms in [1, 2, 3, 4, 5, 6, 7, 8, 9, 19] {
                 let vs: Vec<Vec<f64>> = (0..terms).map(|_| random(len, &mut rng)).collect();
                 let cs: Vec<f64> = (0..terms).map(|_| rng.random()).collect();
                 for own in [0, terms / 2, terms - 1] {
@@ -252,6 +320,10 @@ mod tests {
                         add(&mut sum, v);
                     }
                     assert_eq!(fused, multi, "len {len} terms {terms}");
+                    let mut general = vec![0.0; len];
+                    let dg = mix_general(&mut general, &t, own, 1.0 / terms as f64);
+                    assert_eq!(d.to_bits(), dg.to_bits(), "unrolled and general agree");
+                    assert_eq!(fused, general);
                     let d2 = dist2_scaled(&vs[own], &sum, 1.0 / terms as f64);
                     assert!(close(d, d2), "{d} vs {d2}");
                 }
