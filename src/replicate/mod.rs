@@ -203,11 +203,15 @@ fn cancel_on_ctrl_c() -> Result<Arc<AtomicBool>> {
 }
 
 /// What one step of a rollout (the J evaluation's, the direct search's) costs, in steps
-/// of a learning run at the same N (measured with `perf` on the replicate workload: a
-/// learning step at N = 20 averages ~13 µs over the ten algorithms, a search step ~1.6 µs,
-/// an evaluation step ~0.5 µs), so that the progress bar's ETA holds.
-const SEARCH_STEP: f64 = 0.12;
-const EVAL_STEP: f64 = 0.04;
+/// of a learning run at the same N, so that the progress bar's ETA holds. Measured on one
+/// thread from `replicate --steps 10` (searches and evaluations only) against a full run:
+/// a learning step at N = 20 averages ~5.6 µs over the ten algorithms, a search step
+/// ~0.43 µs (0.077 of a learning step), an evaluation step ~0.32 µs (0.058). With both
+/// cores busy a learning step slows more than a search step (they share the L3), and on
+/// the default two-core run 0.10 kept the bar within 4.1 points of the elapsed time
+/// throughout where 0.08 left it 6.3 points behind (docs/PERFORMANCE.md).
+const SEARCH_STEP: f64 = 0.10;
+const EVAL_STEP: f64 = 0.06;
 
 /// A J evaluation, in learning steps.
 fn eval_cost(spec: &ExperimentSpec) -> u64 {
