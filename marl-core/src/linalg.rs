@@ -169,48 +169,53 @@ fn mix_fixed<const T: usize>(
     let k = out.len();
     let vs: [&[f64]; T] = std::array::from_fn(|t| &terms[t].1[..k]);
     let cs: [f64x4; T] = std::array::from_fn(|t| f64x4::splat(terms[t].0));
+    mix_passes(out, terms, own, inv, |i| {
+        let v = load(vs[0], i);
+        let (mut o, mut s) = (cs[0] * v, v);
+        for t in 1..T {
+            let v = load(vs[t], i);
+            o += cs[t] * v;
+            s += v;
+        }
+        (o, s)
+    })
+}
+
+/// [`mix_fused`] for any number of terms (lengths checked by the caller).
+fn mix_general(out: &mut [f64], terms: &[(f64, &[f64])], own: usize, inv: f64) -> f64 {
+    let ((c0, v0), rest) = (terms[0], &terms[1..]);
+    let c0v = f64x4::splat(c0);
+    mix_passes(out, terms, own, inv, |i| {
+        let v = load(v0, i);
+        let (mut o, mut s) = (c0v * v, v);
+        for &(c, v) in rest {
+            let v = load(v, i);
+            o += f64x4::splat(c) * v;
+            s += v;
+        }
+        (o, s)
+    })
+}
+
+/// The pass both forms share: `chunk(i)` gives coordinates `i..i + 4` of the mix and of
+/// the terms' sum; this writes the mix, adds the distance to the mean, and finishes the
+/// coordinates past the last whole chunk one at a time.
+#[inline(always)]
+fn mix_passes(
+    out: &mut [f64],
+    terms: &[(f64, &[f64])],
+    own: usize,
+    inv: f64,
+    mut chunk: impl FnMut(usize) -> (f64x4, f64x4),
+) -> f64 {
+    let k = out.len();
     let own_v = &terms[own].1[..k];
     let m = f64x4::splat(inv);
     let mut acc = f64x4::ZERO;
     let full = k - k % 4;
     let mut i = 0;
     while i < full {
-        let v = load(vs[0], i);
-        let mut o = cs[0] * v;
-        let mut s = v;
-        for t in 1..T {
-            let v = load(vs[t], i);
-            o += cs[t] * v;
-            s += v;
-        }
-        out[i..i + 4].copy_from_slice(&o.to_array());
-        let d = load(own_v, i) - s * m;
-        acc += d * d;
-        i += 4;
-    }
-    let tail = mix_tail(out, terms, own, inv, full);
-    let a = acc.to_array();
-    ((a[0] + a[2]) + (a[1] + a[3])) + tail
-}
-
-/// [`mix_fused`] for any number of terms (lengths checked by the caller).
-fn mix_general(out: &mut [f64], terms: &[(f64, &[f64])], own: usize, inv: f64) -> f64 {
-    let k = out.len();
-    let own_v = terms[own].1;
-    let ((c0, v0), rest) = (terms[0], &terms[1..]);
-    let (c0v, m) = (f64x4::splat(c0), f64x4::splat(inv));
-    let mut acc = f64x4::ZERO;
-    let full = k - k % 4;
-    let mut i = 0;
-    while i < full {
-        let v = load(v0, i);
-        let mut o = c0v * v;
-        let mut s = v;
-        for &(c, v) in rest {
-            let v = load(v, i);
-            o += f64x4::splat(c) * v;
-            s += v;
-        }
+        let (o, s) = chunk(i);
         out[i..i + 4].copy_from_slice(&o.to_array());
         let d = load(own_v, i) - s * m;
         acc += d * d;
