@@ -148,34 +148,12 @@ fn pathwise_gradient(
             let z = &rollout[1 + step * per_step..1 + (step + 1) * per_step];
             rbf_into(s, &centres, &mut psi);
             if step < track_from {
-                eta.fill(0.0);
-                for (t, p) in theta.chunks_exact(n).zip(psi.chunks_exact(n)) {
-                    for (e, (t, p)) in eta.iter_mut().zip(t.iter().zip(p)) {
-                        *e += t * p;
-                    }
-                }
+                means_into(&theta, &psi, &mut eta);
                 let drift_a = (0..n).fold(0.0, |d, i| d + env.b[i] * (eta[i] + sigma * z[i]));
                 s = env.phi * s.abs() + drift_a + env.noise_scale() * z[n];
                 continue;
             }
-            // eta_i = theta_i . psi_i; d eta_i / ds = sum_m theta_im (c_im - s) psi_im / variance.
-            eta.fill(0.0);
-            deta.fill(0.0);
-            for ((t, p), c) in theta
-                .chunks_exact(n)
-                .zip(psi.chunks_exact(n))
-                .zip(centres.chunks_exact(n))
-            {
-                for ((e, de), (t, (p, c))) in eta
-                    .iter_mut()
-                    .zip(deta.iter_mut())
-                    .zip(t.iter().zip(p.iter().zip(c)))
-                {
-                    let tp = t * p;
-                    *e += tp;
-                    *de += tp * (c - s);
-                }
-            }
+            means_and_slopes_into(&theta, &psi, &centres, s, &mut eta, &mut deta);
             let (mut r_coeff_s, mut s_coeff, mut drift_a, mut reward) = (0.0, 0.0, 0.0, 0.0);
             for i in 0..n {
                 let a = eta[i] + sigma * z[i];
@@ -188,24 +166,10 @@ fn pathwise_gradient(
                 drift_a += env.b[i] * a;
             }
             let alpha = env.phi * s.signum() + s_coeff;
-            // The gradient takes this step's sensitivity, then the sensitivity moves on:
-            // one pass over both.
             let counted = step >= spec.burn_in;
             let coeff_ds = r_coeff_s + 2.0 * ks_sum * s;
-            for ((g, d), p) in grad
-                .chunks_exact_mut(n)
-                .zip(ds.chunks_exact_mut(n))
-                .zip(psi.chunks_exact(n))
-            {
-                if counted {
-                    for ((g, d), (p, r)) in g.iter_mut().zip(&*d).zip(p.iter().zip(&r_direct)) {
-                        *g += r * p + coeff_ds * d;
-                    }
-                }
-                for ((d, p), b) in d.iter_mut().zip(p).zip(&env.b) {
-                    *d = alpha * *d + b * p;
-                }
-            }
+            let grad_step = counted.then_some((&mut grad[..], &r_direct[..], coeff_ds));
+            advance_sensitivity(grad_step, &mut ds, &psi, &env.b, alpha);
             if counted {
                 value += sign * reward / n as f64;
             }
@@ -217,6 +181,74 @@ fn pathwise_gradient(
     let agent_major =
         (0..dim).map(|x| scale * grad[(x % POLICY_FEATURES) * n + x / POLICY_FEATURES]);
     (value / count, agent_major.collect())
+}
+
+/// `eta[i] = sum_m theta[m n + i] psi[m n + i]` (feature-major), summed in feature order.
+fn means_into(theta: &[f64], psi: &[f64], eta: &mut [f64]) {
+    let n = eta.len();
+    eta.fill(0.0);
+    for (t, p) in theta.chunks_exact(n).zip(psi.chunks_exact(n)) {
+        for (e, (t, p)) in eta.iter_mut().zip(t.iter().zip(p)) {
+            *e += t * p;
+        }
+    }
+}
+
+/// [`means_into`] and, in the same pass, `deta[i] = sum_m theta psi (c - s)`: the slope
+/// of agent i's mean in s, times the RBF variance (feature-major, in feature order).
+fn means_and_slopes_into(
+    theta: &[f64],
+    psi: &[f64],
+    centres: &[f64],
+    s: f64,
+    eta: &mut [f64],
+    deta: &mut [f64],
+) {
+    let n = eta.len();
+    eta.fill(0.0);
+    deta.fill(0.0);
+    for ((t, p), c) in theta
+        .chunks_exact(n)
+        .zip(psi.chunks_exact(n))
+        .zip(centres.chunks_exact(n))
+    {
+        for ((e, de), (t, (p, c))) in eta
+            .iter_mut()
+            .zip(deta.iter_mut())
+            .zip(t.iter().zip(p.iter().zip(c)))
+        {
+            let tp = t * p;
+            *e += tp;
+            *de += tp * (c - s);
+        }
+    }
+}
+
+/// One pass over the feature-major sensitivity `ds`: with `grad = Some((g, r, c))` the
+/// gradient first takes this step's share `r_i psi + c ds`, then the sensitivity moves
+/// on, `ds = alpha ds + b_i psi`.
+fn advance_sensitivity(
+    grad: Option<(&mut [f64], &[f64], f64)>,
+    ds: &mut [f64],
+    psi: &[f64],
+    b: &[f64],
+    alpha: f64,
+) {
+    let n = b.len();
+    let (mut grad, r_direct, coeff_ds) = match grad {
+        Some((g, r, c)) => (Some(g.chunks_exact_mut(n)), r, c),
+        None => (None, &[][..], 0.0),
+    };
+    for (d, p) in ds.chunks_exact_mut(n).zip(psi.chunks_exact(n)) {
+        if let Some(g) = grad.as_mut().and_then(|g| g.next()) {
+            for ((g, d), (p, r)) in g.iter_mut().zip(&*d).zip(p.iter().zip(r_direct)) {
+                *g += r * p + coeff_ds * d;
+            }
+        }
+        for ((d, p), b) in d.iter_mut().zip(p).zip(b) {
+            *d = alpha * *d + b * p;
+        }
+    }
 }
 
 /// Result of the direct search.
