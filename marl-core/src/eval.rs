@@ -8,6 +8,7 @@
 //! between policies are measured with much less variance than the values themselves.
 //! Draw order per rollout: `s0 ~ N(0,1)`; per step one `N(0,1)` per agent (actions), then `xi`.
 
+use multiversion::multiversion;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
@@ -106,7 +107,11 @@ impl Default for SearchSpec {
 ///
 /// Inside, every per-feature quantity is held feature-major (index `m * n + i`), so each
 /// pass over them is one contiguous loop over the agents that the compiler vectorises;
-/// only the sums over agents that feed the dynamics stay scalar, in agent order.
+/// only the sums over agents that feed the dynamics stay scalar, in agent order. It is
+/// compiled for baseline x86-64 and for AVX2, the copy chosen at run time: the loops are
+/// the same IEEE operations in the same order at either width (no fused multiply-add),
+/// so both copies give the same bits (ARCHITECTURE.md, "Speed of the core").
+#[multiversion(targets("x86_64+avx2"))]
 fn pathwise_gradient(
     env: &Environment,
     sigma: f64,

@@ -15,7 +15,9 @@
 //! is at most 2 ulp (measured over 10^6 arguments by the test below; results below
 //! `exp(-708.39)`, subnormal or zero in `f64::exp`, are 0).
 
-use wide::{CmpGt, f64x4, u64x4};
+use wide::f64x4;
+
+use crate::linalg::{Lanes, WIDE_FROM};
 
 use crate::exp_table::EXP2_TABLE;
 
@@ -30,32 +32,37 @@ const RBF_GAIN: f64 = 1.0 / (2.0 * RBF_VARIANCE);
 /// result is not `e^x` (the exponent field overflows): RBF arguments are never positive.
 #[inline]
 pub fn exp4(x: f64x4) -> f64x4 {
+    exp_lanes::<f64x4>((), x)
+}
+
+/// [`exp4`] in either four-lane form of [`linalg`]: the same operations, the same bits.
+#[inline(always)]
+pub fn exp_lanes<L: Lanes>(isa: L::Isa, x: L) -> L {
     // 256 / ln 2, and ln 2 / 256 split so that k * L_HI is exact for |k| < 2^35.
     const INV_L: f64 = 256.0 / std::f64::consts::LN_2;
     const L_HI: f64 = 0.693145751953125 / 256.0;
     const L_LO: f64 = 1.428_606_820_309_417_3e-6 / 256.0;
     // 1.5 * 2^52: adding it rounds to an integer held in the low mantissa bits.
     const SHIFTER: f64 = 6_755_399_441_055_744.0;
-    let shifter = f64x4::splat(SHIFTER);
-    let kt = x * f64x4::splat(INV_L) + shifter;
-    let k = kt - shifter;
-    let r = x - k * f64x4::splat(L_HI);
-    let r = r - k * f64x4::splat(L_LO);
+    let c = |v: f64| L::splat(isa, v);
+    let kt = x * c(INV_L) + c(SHIFTER);
+    let k = kt - c(SHIFTER);
+    let r = x - k * c(L_HI);
+    let r = r - k * c(L_LO);
     // e^r - 1 = r + r^2 (1/2 + r (1/6 + r/24)), |r| <= ln2/512 (+ rounding).
-    let q = r * f64x4::splat(1.0 / 24.0) + f64x4::splat(1.0 / 6.0);
-    let q = q * r + f64x4::splat(0.5);
+    let q = r * c(1.0 / 24.0) + c(1.0 / 6.0);
+    let q = q * r + c(0.5);
     let p = r + (r * r) * q;
     // The low bits of kt's mantissa are k = 256 m + j (two's complement).
-    let kb: [u64; 4] = bytemuck::cast(kt);
-    let t = f64x4::from(kb.map(|b| f64::from_bits(EXP2_TABLE[(b & 255) as usize])));
-    let y = t + t * p;
+    let t = kt
+        .to_array()
+        .map(|v| f64::from_bits(EXP2_TABLE[(v.to_bits() & 255) as usize]));
+    let t = L::from_array(isa, t);
     // 2^m: (k - j) << 44 is m << 52 (the shifter's own bits shift out), added to y's
     // exponent field; y is in (0.997, 2) and m >= -1022 on the accepted range, with
-    // j >= 4 where m = -1022, so the result stays normal.
-    let scale = (u64x4::from(kb) & u64x4::splat(!255)) << 44;
-    let out: f64x4 = bytemuck::cast(bytemuck::cast::<f64x4, u64x4>(y) + scale);
-    // 0 (all bits clear) where x <= -708.39 or x is NaN: one compare and one mask.
-    out & x.cmp_gt(f64x4::splat(-708.39))
+    // j >= 4 where m = -1022, so the result stays normal. 0 where x <= -708.39 or x is
+    // NaN.
+    L::scale_exp(kt, t + t * p, x)
 }
 
 /// `e^x`, the one-lane form of [`exp4`] (the same bits).
@@ -66,10 +73,22 @@ pub fn exp(x: f64) -> f64 {
 
 /// `exp` of every entry of `xs`, in place, four lanes at a time (same bits as [`exp`]).
 pub fn exp_in_place(xs: &mut [f64]) {
+    if xs.len() >= WIDE_FROM {
+        exp_in_place_wide(xs)
+    } else {
+        exp_in_place_in::<f64x4>((), xs)
+    }
+}
+
+crate::linalg::wide_form!(exp_in_place_wide(xs: &mut [f64]), |isa: L| exp_in_place_in::<L>(isa, xs));
+
+/// [`exp_in_place`] in the form `L`.
+#[inline(always)]
+pub(crate) fn exp_in_place_in<L: Lanes>(isa: L::Isa, xs: &mut [f64]) {
     let mut x4 = xs.chunks_exact_mut(4);
     for x in &mut x4 {
-        let e = exp4(f64x4::from([x[0], x[1], x[2], x[3]])).to_array();
-        x.copy_from_slice(&e);
+        let e = exp_lanes::<L>(isa, L::from_array(isa, [x[0], x[1], x[2], x[3]]));
+        x.copy_from_slice(&e.to_array());
     }
     for x in x4.into_remainder() {
         *x = exp(*x);
@@ -98,13 +117,30 @@ pub fn rbf_ds(s: f64, c: f64) -> f64 {
 /// `out[k] = rbf(s, centres[k])` for every k, four lanes at a time (same bits as [`rbf`]).
 pub fn rbf_into(s: f64, centres: &[f64], out: &mut [f64]) {
     assert_eq!(centres.len(), out.len(), "one output per centre");
-    let sv = f64x4::splat(s);
-    let gain = f64x4::splat(RBF_GAIN);
+    if out.len() >= WIDE_FROM {
+        rbf_into_wide(s, centres, out)
+    } else {
+        rbf_into_in::<f64x4>((), s, centres, out)
+    }
+}
+
+crate::linalg::wide_form!(
+    rbf_into_wide(s: f64, centres: &[f64], out: &mut [f64]),
+    |isa: L| rbf_into_in::<L>(isa, s, centres, out)
+);
+
+/// [`rbf_into`] in the form `L`.
+#[inline(always)]
+pub(crate) fn rbf_into_in<L: Lanes>(isa: L::Isa, s: f64, centres: &[f64], out: &mut [f64]) {
+    let sv = L::splat(isa, s);
+    let gain = L::splat(isa, RBF_GAIN);
+    let zero = L::splat(isa, 0.0);
     let mut c4 = centres.chunks_exact(4);
     let mut o4 = out.chunks_exact_mut(4);
     for (c, o) in (&mut c4).zip(&mut o4) {
-        let d = sv - f64x4::from([c[0], c[1], c[2], c[3]]);
-        let e = exp4(-(d * d) * gain).to_array();
+        let d = sv - L::from_array(isa, [c[0], c[1], c[2], c[3]]);
+        // 0 - d² is -d² bit for bit but at d = 0 (+0 for -0), where both give e^0 = 1.
+        let e = exp_lanes::<L>(isa, zero - (d * d) * gain).to_array();
         o.copy_from_slice(&e);
     }
     for (c, o) in c4.remainder().iter().zip(o4.into_remainder()) {
@@ -203,6 +239,41 @@ mod tests {
                     .zip(&out)
                     .all(|(a, o)| a.to_bits() == o.to_bits())
             );
+        }
+    }
+
+    /// The AVX2 form (vectors of `WIDE_FROM` entries or more on a CPU with AVX2) and the
+    /// baseline form of the exponential and of the RBFs give the same bits, edge cases
+    /// included (the cut-off at -708.39, NaN, signed zeros, a centre hit exactly).
+    #[test]
+    fn the_avx2_form_of_the_exponential_has_the_bits_of_the_baseline_form() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut xs: Vec<f64> = (0..100_003)
+            .map(|_| rng.random_range(-745.0..0.0))
+            .collect();
+        xs.extend([
+            0.0,
+            -0.0,
+            -708.39,
+            -708.389_999_999,
+            -708.390_000_001,
+            f64::NAN,
+            -1e-300,
+            -745.2,
+            f64::NEG_INFINITY,
+            -1e-17,
+        ]);
+        let bits = |x: &[f64]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        let (mut fast, mut slow) = (xs.clone(), xs.clone());
+        exp_in_place(&mut fast);
+        exp_in_place_in::<f64x4>((), &mut slow);
+        assert_eq!(bits(&fast), bits(&slow));
+        let centres: Vec<f64> = (0..1001).map(|_| rng.random_range(-1.0..3.0)).collect();
+        for s in [-1.0, 0.0, 0.3, 2.9, 5.0, centres[17]] {
+            let (mut fast, mut slow) = (vec![0.0; 1001], vec![0.0; 1001]);
+            rbf_into(s, &centres, &mut fast);
+            rbf_into_in::<f64x4>((), s, &centres, &mut slow);
+            assert_eq!(bits(&fast), bits(&slow), "s = {s}");
         }
     }
 }

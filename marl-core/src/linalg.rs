@@ -18,7 +18,7 @@ use multiversion::multiversion;
 #[cfg(target_arch = "x86_64")]
 use pulp::{Simd, x86::V3};
 use std::ops::{Add, AddAssign, Mul, Sub};
-use wide::f64x4;
+use wide::{CmpGt, f64x4, u64x4};
 
 /// Independent partial sums of a reduction (two four-lane vectors).
 pub const LANES: usize = 8;
@@ -39,6 +39,10 @@ pub trait Lanes:
     fn from_array(isa: Self::Isa, x: [f64; 4]) -> Self;
     /// The lanes as an array.
     fn to_array(self) -> [f64; 4];
+    /// The exponential's last step (`features::exp_lanes`): `y * 2^m` with `m` from the
+    /// low mantissa bits of `kt` (`(kt_bits & !255) << 44` added to `y`'s bits, wrapping),
+    /// and 0 (all bits clear) where `x <= -708.39` or `x` is NaN.
+    fn scale_exp(kt: Self, y: Self, x: Self) -> Self;
 }
 
 impl Lanes for f64x4 {
@@ -54,6 +58,12 @@ impl Lanes for f64x4 {
     #[inline(always)]
     fn to_array(self) -> [f64; 4] {
         f64x4::to_array(self)
+    }
+    #[inline(always)]
+    fn scale_exp(kt: Self, y: Self, x: Self) -> Self {
+        let scale = (bytemuck::cast::<f64x4, u64x4>(kt) & u64x4::splat(!255)) << 44;
+        let out: f64x4 = bytemuck::cast(bytemuck::cast::<f64x4, u64x4>(y) + scale);
+        out & x.cmp_gt(f64x4::splat(-708.39))
     }
 }
 
@@ -104,6 +114,17 @@ impl Lanes for Avx {
     fn to_array(self) -> [f64; 4] {
         pulp::cast(self.1)
     }
+    #[inline(always)]
+    fn scale_exp(kt: Self, y: Self, x: Self) -> Self {
+        let isa = kt.0;
+        let (kt, y, x) = (kt.to_array(), y.to_array(), x.to_array());
+        let out = std::array::from_fn(|l| {
+            let scale = (kt[l].to_bits() & !255) << 44;
+            let v = f64::from_bits(y[l].to_bits().wrapping_add(scale));
+            if x[l] > -708.39 { v } else { 0.0 }
+        });
+        Avx::from_array(isa, out)
+    }
 }
 
 /// Defines `$name`, the AVX2 form of a kernel: compiled twice by `multiversion`, for
@@ -113,16 +134,16 @@ impl Lanes for Avx {
 /// `$l = f64x4`. Callers enter it only for vectors of at least [`WIDE_FROM`] entries.
 #[cfg(target_arch = "x86_64")]
 macro_rules! wide_form {
-    ($name:ident($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty, |$isa:ident: $l:ident| $body:expr) => {
-        #[multiversion(targets("x86_64+avx2"))]
-        fn $name($($arg: $ty),*) -> $ret {
-            match V3::try_new() {
+    ($name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)?, |$isa:ident: $l:ident| $body:expr) => {
+        #[::multiversion::multiversion(targets("x86_64+avx2"))]
+        fn $name($($arg: $ty),*) $(-> $ret)? {
+            match ::pulp::x86::V3::try_new() {
                 Some($isa) => {
-                    type $l = Avx;
+                    type $l = $crate::linalg::Avx;
                     $body
                 }
                 None => {
-                    type $l = f64x4;
+                    type $l = ::wide::f64x4;
                     let $isa = ();
                     $body
                 }
@@ -134,14 +155,16 @@ macro_rules! wide_form {
 /// Off x86-64 there is one form, the portable one.
 #[cfg(not(target_arch = "x86_64"))]
 macro_rules! wide_form {
-    ($name:ident($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty, |$isa:ident: $l:ident| $body:expr) => {
-        fn $name($($arg: $ty),*) -> $ret {
-            type $l = f64x4;
+    ($name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)?, |$isa:ident: $l:ident| $body:expr) => {
+        fn $name($($arg: $ty),*) $(-> $ret)? {
+            type $l = ::wide::f64x4;
             let $isa = ();
             $body
         }
     };
 }
+
+pub(crate) use wide_form;
 
 /// Defines `$name`, an element-wise loop compiled by `multiversion` for baseline x86-64
 /// and for AVX2 (the compiler vectorises the loop at the width it is given), the copy
