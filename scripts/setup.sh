@@ -9,6 +9,8 @@
 #    prometheus_client: Debian packages when missing and we are root (CI is), pip
 #    packages from tests/py/requirements.txt;
 #  - deploy/prometheus/check.sh checks the alert rules with promtool (Debian's prometheus);
+#  - .ci/run replays `replicate --quick` on an emulated CPU without AVX (qemu-user's
+#    qemu-x86_64 -cpu Nehalem) and compares its runs.json with the native run's;
 #  - tests/py/zenoh_client.py reads a run's telemetry with eclipse-zenoh (PyPI), and
 #    tests/py/python_plant.py runs examples/plant-python's plant on it.
 set -euo pipefail
@@ -22,6 +24,7 @@ command -v ip >/dev/null || missing+=(iproute2)          # the chaos suite's nam
 command -v chromium >/dev/null || missing+=(chromium)
 command -v chromedriver >/dev/null || missing+=(chromium-driver)
 command -v promtool >/dev/null || missing+=(prometheus)     # deploy/prometheus/check.sh
+command -v qemu-x86_64 >/dev/null || missing+=(qemu-user)  # .ci/run: the same bits on a CPU without AVX
 if [ ${#missing[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
     echo "setup: installing ${missing[*]} (Debian packages)"

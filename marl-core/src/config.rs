@@ -101,7 +101,7 @@ impl StepRule {
 
     /// The critic schedule's offset at `n` agents, for the configured `t0` and exponent.
     pub fn critic_t0(self, n: usize, t0: f64, critic_exponent: f64) -> f64 {
-        t0 * self.kappa(n).powf(1.0 / critic_exponent)
+        t0 * libm::pow(self.kappa(n), 1.0 / critic_exponent)
     }
 
     /// The factor the actor schedule is multiplied by at `n` agents.
@@ -456,13 +456,13 @@ impl RunConfig {
         let t0 = self
             .step_rule
             .critic_t0(self.n, self.t0, self.critic_exponent);
-        (t as f64 + t0).powf(-self.critic_exponent)
+        libm::pow(t as f64 + t0, -self.critic_exponent)
     }
 
     /// Actor stepsize `beta_theta(t) = c (t + t0)^-actor_exponent`, `c` from the step rule
     /// (1 up to N = 20).
     pub fn beta_theta(&self, t: u64) -> f64 {
-        self.step_rule.actor_factor(self.n) * (t as f64 + self.t0).powf(-self.actor_exponent)
+        self.step_rule.actor_factor(self.n) * libm::pow(t as f64 + self.t0, -self.actor_exponent)
     }
 }
 
