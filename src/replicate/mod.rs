@@ -209,7 +209,9 @@ fn cancel_on_ctrl_c() -> Result<Arc<AtomicBool>> {
 /// ~0.43 µs (0.077 of a learning step), an evaluation step ~0.32 µs (0.058). With both
 /// cores busy a learning step slows more than a search step (they share the L3), and on
 /// the default two-core run 0.10 kept the bar within 4.1 points of the elapsed time
-/// throughout where 0.08 left it 6.3 points behind (docs/PERFORMANCE.md).
+/// throughout where 0.08 left it 6.3 points behind. With the kernels' AVX2 form the bar
+/// strays up to 9.5 points on the 30 s default run, and no constant weights fitted to
+/// those runs do better than 6.9 (docs/PERFORMANCE.md, "Progress").
 const SEARCH_STEP: f64 = 0.10;
 const EVAL_STEP: f64 = 0.06;
 
