@@ -17,7 +17,7 @@
 
 use wide::f64x4;
 
-use crate::linalg::{Lanes, WIDE_FROM};
+use crate::linalg::Lanes;
 
 use crate::exp_table::EXP2_TABLE;
 
@@ -73,14 +73,10 @@ pub fn exp(x: f64) -> f64 {
 
 /// `exp` of every entry of `xs`, in place, four lanes at a time (same bits as [`exp`]).
 pub fn exp_in_place(xs: &mut [f64]) {
-    if xs.len() >= WIDE_FROM {
-        exp_in_place_wide(xs)
-    } else {
-        exp_in_place_in::<f64x4>((), xs)
-    }
+    exp_in_place_forms(xs)
 }
 
-crate::linalg::wide_form!(exp_in_place_wide(xs: &mut [f64]), |isa: L| exp_in_place_in::<L>(isa, xs));
+crate::linalg::wide_form!(exp_in_place_forms(xs: &mut [f64]), len xs.len(), |isa: L| exp_in_place_in::<L>(isa, xs));
 
 /// [`exp_in_place`] in the form `L`.
 #[inline(always)]
@@ -117,15 +113,11 @@ pub fn rbf_ds(s: f64, c: f64) -> f64 {
 /// `out[k] = rbf(s, centres[k])` for every k, four lanes at a time (same bits as [`rbf`]).
 pub fn rbf_into(s: f64, centres: &[f64], out: &mut [f64]) {
     assert_eq!(centres.len(), out.len(), "one output per centre");
-    if out.len() >= WIDE_FROM {
-        rbf_into_wide(s, centres, out)
-    } else {
-        rbf_into_in::<f64x4>((), s, centres, out)
-    }
+    rbf_into_forms(s, centres, out)
 }
 
 crate::linalg::wide_form!(
-    rbf_into_wide(s: f64, centres: &[f64], out: &mut [f64]),
+    rbf_into_forms(s: f64, centres: &[f64], out: &mut [f64]), len out.len(),
     |isa: L| rbf_into_in::<L>(isa, s, centres, out)
 );
 

@@ -14,7 +14,6 @@
 //! the same order and give the same bits (tested for every kernel): a field board
 //! without AVX and a workstation with it compute the same run.
 
-use multiversion::multiversion;
 #[cfg(target_arch = "x86_64")]
 use pulp::{Simd, x86::V3};
 use std::ops::{Add, AddAssign, Mul, Sub};
@@ -127,26 +126,38 @@ impl Lanes for Avx {
     }
 }
 
-/// Defines `$name`, the AVX2 form of a kernel: compiled twice by `multiversion`, for
-/// baseline x86-64 and with AVX2 enabled, the copy chosen once at run time from the CPU's
-/// features. In the AVX2 copy `$body` runs with `$l = Avx` (256-bit registers) when
-/// `pulp` confirms the rest of x86-64-v3; otherwise, and in the baseline copy, with
-/// `$l = f64x4`. Callers enter it only for vectors of at least [`WIDE_FROM`] entries.
+/// Defines `$name`, a kernel in both forms with the choice between them: vectors shorter
+/// than [`WIDE_FROM`] (`$len`) run `$body` inline with `$l = f64x4`; longer ones enter a
+/// copy compiled by `multiversion` for baseline x86-64 and with AVX2 enabled, chosen once
+/// at run time from the CPU's features, where `$body` runs with `$l = Avx` (256-bit
+/// registers) when `pulp` confirms the rest of x86-64-v3, and with `$l = f64x4`
+/// otherwise. A body that does not name `$l` (an element-wise loop) is vectorised by the
+/// compiler at the width of the copy it is in.
 #[cfg(target_arch = "x86_64")]
 macro_rules! wide_form {
-    ($name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)?, |$isa:ident: $l:ident| $body:expr) => {
-        #[::multiversion::multiversion(targets("x86_64+avx2"))]
+    ($name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)?, len $len:expr, |$isa:ident: $l:ident| $body:expr) => {
+        #[inline]
         fn $name($($arg: $ty),*) $(-> $ret)? {
-            match ::pulp::x86::V3::try_new() {
-                Some($isa) => {
-                    type $l = $crate::linalg::Avx;
-                    $body
+            #[::multiversion::multiversion(targets("x86_64+avx2"))]
+            fn either_copy($($arg: $ty),*) $(-> $ret)? {
+                match ::pulp::x86::V3::try_new() {
+                    Some($isa) => {
+                        type $l = $crate::linalg::Avx;
+                        $body
+                    }
+                    None => {
+                        type $l = ::wide::f64x4;
+                        let $isa = ();
+                        $body
+                    }
                 }
-                None => {
-                    type $l = ::wide::f64x4;
-                    let $isa = ();
-                    $body
-                }
+            }
+            if $len >= $crate::linalg::WIDE_FROM {
+                either_copy($($arg),*)
+            } else {
+                type $l = ::wide::f64x4;
+                let $isa = ();
+                $body
             }
         }
     };
@@ -155,7 +166,8 @@ macro_rules! wide_form {
 /// Off x86-64 there is one form, the portable one.
 #[cfg(not(target_arch = "x86_64"))]
 macro_rules! wide_form {
-    ($name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)?, |$isa:ident: $l:ident| $body:expr) => {
+    ($name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)?, len $len:expr, |$isa:ident: $l:ident| $body:expr) => {
+        #[inline]
         fn $name($($arg: $ty),*) $(-> $ret)? {
             type $l = ::wide::f64x4;
             let $isa = ();
@@ -165,16 +177,6 @@ macro_rules! wide_form {
 }
 
 pub(crate) use wide_form;
-
-/// Defines `$name`, an element-wise loop compiled by `multiversion` for baseline x86-64
-/// and for AVX2 (the compiler vectorises the loop at the width it is given), the copy
-/// chosen once at run time.
-macro_rules! wide_loop {
-    ($name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
-        #[multiversion(targets("x86_64+avx2"))]
-        fn $name($($arg: $ty),*) $(-> $ret)? $body
-    };
-}
 
 /// Four consecutive entries from `x[i..]`.
 #[inline(always)]
@@ -215,14 +217,10 @@ fn reduce<L: Lanes>(
 #[inline]
 pub fn dot(a: &[f64], b: &[f64]) -> f64 {
     assert_eq!(a.len(), b.len(), "dot of vectors of different lengths");
-    if a.len() >= WIDE_FROM {
-        dot_wide(a, b)
-    } else {
-        dot_in::<f64x4>((), a, b)
-    }
+    dot_forms(a, b)
 }
 
-wide_form!(dot_wide(a: &[f64], b: &[f64]) -> f64, |isa: L| dot_in::<L>(isa, a, b));
+wide_form!(dot_forms(a: &[f64], b: &[f64]) -> f64, len a.len(), |isa: L| dot_in::<L>(isa, a, b));
 
 /// [`dot`] in the form `L`.
 #[inline(always)]
@@ -246,14 +244,10 @@ pub fn dot2(a: &[f64], b: &[f64], w: &[f64]) -> (f64, f64) {
         a.len() == w.len() && b.len() == w.len(),
         "dot of vectors of different lengths"
     );
-    if w.len() >= WIDE_FROM {
-        dot2_wide(a, b, w)
-    } else {
-        dot2_in::<f64x4>((), a, b, w)
-    }
+    dot2_forms(a, b, w)
 }
 
-wide_form!(dot2_wide(a: &[f64], b: &[f64], w: &[f64]) -> (f64, f64), |isa: L| dot2_in::<L>(isa, a, b, w));
+wide_form!(dot2_forms(a: &[f64], b: &[f64], w: &[f64]) -> (f64, f64), len w.len(), |isa: L| dot2_in::<L>(isa, a, b, w));
 
 /// [`dot2`] in the form `L`.
 #[inline(always)]
@@ -280,14 +274,10 @@ pub fn dot2_in<L: Lanes>(isa: L::Isa, a: &[f64], b: &[f64], w: &[f64]) -> (f64, 
 #[inline]
 pub fn dist2(a: &[f64], b: &[f64]) -> f64 {
     assert_eq!(a.len(), b.len(), "distance of vectors of different lengths");
-    if a.len() >= WIDE_FROM {
-        dist2_wide(a, b)
-    } else {
-        dist2_in::<f64x4>((), a, b)
-    }
+    dist2_forms(a, b)
 }
 
-wide_form!(dist2_wide(a: &[f64], b: &[f64]) -> f64, |isa: L| dist2_in::<L>(isa, a, b));
+wide_form!(dist2_forms(a: &[f64], b: &[f64]) -> f64, len a.len(), |isa: L| dist2_in::<L>(isa, a, b));
 
 /// [`dist2`] in the form `L`.
 #[inline(always)]
@@ -309,14 +299,10 @@ pub fn dist2_in<L: Lanes>(isa: L::Isa, a: &[f64], b: &[f64]) -> f64 {
 #[inline]
 pub fn dist2_scaled(a: &[f64], b: &[f64], inv: f64) -> f64 {
     assert_eq!(a.len(), b.len(), "distance of vectors of different lengths");
-    if a.len() >= WIDE_FROM {
-        dist2_scaled_wide(a, b, inv)
-    } else {
-        dist2_scaled_in::<f64x4>((), a, b, inv)
-    }
+    dist2_scaled_forms(a, b, inv)
 }
 
-wide_form!(dist2_scaled_wide(a: &[f64], b: &[f64], inv: f64) -> f64, |isa: L| dist2_scaled_in::<L>(isa, a, b, inv));
+wide_form!(dist2_scaled_forms(a: &[f64], b: &[f64], inv: f64) -> f64, len a.len(), |isa: L| dist2_scaled_in::<L>(isa, a, b, inv));
 
 /// [`dist2_scaled`] in the form `L`.
 #[inline(always)]
@@ -339,16 +325,10 @@ pub fn dist2_scaled_in<L: Lanes>(isa: L::Isa, a: &[f64], b: &[f64], inv: f64) ->
 #[inline]
 pub fn scale(out: &mut [f64], c: f64, v: &[f64]) {
     assert_eq!(out.len(), v.len(), "lengths differ");
-    if out.len() >= WIDE_FROM {
-        scale_wide(out, c, v)
-    } else {
-        scale_loop(out, c, v)
-    }
+    scale_forms(out, c, v)
 }
 
-wide_loop!(scale_wide(out: &mut [f64], c: f64, v: &[f64]) {
-    scale_loop(out, c, v)
-});
+wide_form!(scale_forms(out: &mut [f64], c: f64, v: &[f64]), len out.len(), |_isa: _L| scale_loop(out, c, v));
 
 /// The loop of [`scale`].
 #[inline(always)]
@@ -362,16 +342,10 @@ fn scale_loop(out: &mut [f64], c: f64, v: &[f64]) {
 #[inline]
 pub fn axpy(out: &mut [f64], c: f64, v: &[f64]) {
     assert_eq!(out.len(), v.len(), "lengths differ");
-    if out.len() >= WIDE_FROM {
-        axpy_wide(out, c, v)
-    } else {
-        axpy_loop(out, c, v)
-    }
+    axpy_forms(out, c, v)
 }
 
-wide_loop!(axpy_wide(out: &mut [f64], c: f64, v: &[f64]) {
-    axpy_loop(out, c, v)
-});
+wide_form!(axpy_forms(out: &mut [f64], c: f64, v: &[f64]), len out.len(), |_isa: _L| axpy_loop(out, c, v));
 
 /// The loop of [`axpy`].
 #[inline(always)]
@@ -398,15 +372,12 @@ pub fn mix_fused(out: &mut [f64], terms: &[(f64, &[f64])], own: usize, inv: f64)
         terms.iter().all(|(_, v)| v.len() == out.len()),
         "lengths differ"
     );
-    if out.len() >= WIDE_FROM {
-        mix_wide(out, terms, own, inv)
-    } else {
-        mix_in::<f64x4>((), out, terms, own, inv)
-    }
+    mix_forms(out, terms, own, inv)
 }
 
 wide_form!(
-    mix_wide(out: &mut [f64], terms: &[(f64, &[f64])], own: usize, inv: f64) -> f64,
+    mix_forms(out: &mut [f64], terms: &[(f64, &[f64])], own: usize, inv: f64) -> f64,
+    len out.len(),
     |isa: L| mix_in::<L>(isa, out, terms, own, inv)
 );
 
@@ -554,16 +525,10 @@ pub fn add_scaled_checked(out: &mut [f64], w: &[f64], alpha: f64, x: &[f64], lim
         out.len() == w.len() && out.len() == x.len(),
         "lengths differ"
     );
-    if out.len() >= WIDE_FROM {
-        add_scaled_checked_wide(out, w, alpha, x, limit)
-    } else {
-        add_scaled_checked_loop(out, w, alpha, x, limit)
-    }
+    add_scaled_checked_forms(out, w, alpha, x, limit)
 }
 
-wide_loop!(add_scaled_checked_wide(out: &mut [f64], w: &[f64], alpha: f64, x: &[f64], limit: f64) -> usize {
-    add_scaled_checked_loop(out, w, alpha, x, limit)
-});
+wide_form!(add_scaled_checked_forms(out: &mut [f64], w: &[f64], alpha: f64, x: &[f64], limit: f64) -> usize, len out.len(), |_isa: _L| add_scaled_checked_loop(out, w, alpha, x, limit));
 
 /// The loop of [`add_scaled_checked`].
 #[inline(always)]
@@ -581,16 +546,10 @@ fn add_scaled_checked_loop(out: &mut [f64], w: &[f64], alpha: f64, x: &[f64], li
 #[inline]
 pub fn add(sum: &mut [f64], v: &[f64]) {
     assert_eq!(sum.len(), v.len(), "lengths differ");
-    if sum.len() >= WIDE_FROM {
-        add_wide(sum, v)
-    } else {
-        add_loop(sum, v)
-    }
+    add_forms(sum, v)
 }
 
-wide_loop!(add_wide(sum: &mut [f64], v: &[f64]) {
-    add_loop(sum, v)
-});
+wide_form!(add_forms(sum: &mut [f64], v: &[f64]), len sum.len(), |_isa: _L| add_loop(sum, v));
 
 /// The loop of [`add`].
 #[inline(always)]
