@@ -72,7 +72,13 @@ struct ClusterSpec {
     /// the peers that dial it: it forwards between them and other routers, not between
     /// two of them). Between sites, every message crosses both routers.
     sites: usize,
+    /// Agent i runs as user id `AGENT_UID + i` (needs root): gossip-dialed sessions all
+    /// leave from 127.0.0.1, so only iptables' `owner` match tells agents' packets apart.
+    agent_uids: bool,
 }
+
+/// The first user id of agents run as users of their own ([`ClusterSpec::agent_uids`]).
+const AGENT_UID: u32 = 47_000;
 
 impl Default for ClusterSpec {
     fn default() -> Self {
@@ -95,6 +101,7 @@ impl Default for ClusterSpec {
             start_timeout_ms: 60_000,
             discovery: "off",
             sites: 0,
+            agent_uids: false,
         }
     }
 }
@@ -113,6 +120,11 @@ impl ClusterSpec {
     fn start(&self) -> Cluster {
         let tmp = tempfile::tempdir().unwrap();
         let dir = tmp.path().to_owned();
+        if self.agent_uids {
+            // Agents of other users create their data directories here.
+            use std::os::unix::fs::PermissionsExt;
+            std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o777)).unwrap();
+        }
         let n = self.n;
         let ip = |i: usize| {
             if self.distinct_addresses {
@@ -248,7 +260,8 @@ impl ClusterSpec {
             a.extend(config(protocol::secure::Role::Agent(i)));
             a.extend(lane.clone());
             a.extend(discovery.clone());
-            agents.push(Proc::start(a, dir.join(format!("agent{i}.log"))));
+            let uid = self.agent_uids.then(|| AGENT_UID + i as u32);
+            agents.push(Proc::start_as(a, dir.join(format!("agent{i}.log")), uid));
         }
         let plant = Proc::start(plant_args, dir.join("plant.log"));
         Cluster {
@@ -1602,6 +1615,112 @@ fn an_agent_restarted_on_another_port_is_rediscovered() {
             "agent {i}"
         );
     }
+}
+
+/// Agents that dial only the plant meet each other by gossip. A cut of the pair 0-1 (what
+/// each sends to the other's listener dropped; the plant and agent 2 untouched) is seen by
+/// both, the pair stays apart while the cut lasts and the third pairs keep exchanging,
+/// and after the heal the two meet again with no configuration change: the side that
+/// dialed dials again ([`runtime::redial`]), which zenoh 1.10's gossip never does for a
+/// peer it already knows.
+#[test]
+fn a_pair_cut_under_gossip_discovery_meets_again_after_the_heal() {
+    if let Some(why) = iptables_unavailable() {
+        eprintln!("skipped: {why}");
+        return;
+    }
+    let spec = ClusterSpec {
+        n: 3,
+        topology: TopologySpec::Full,
+        plant_only: true,
+        discovery: "gossip",
+        agent_uids: true,
+        gossip_deadline_ms: 300,
+        action_deadline_ms: 800,
+        ..ClusterSpec::default()
+    };
+    let c = spec.start();
+    c.wait_round(300, Duration::from_secs(120));
+    let all_pairs = |c: &Cluster| (0..3).all(|i| (0..3).all(|j| i == j || sees(c, i, j)));
+    wait_for("every pair to meet", Duration::from_secs(60), || {
+        all_pairs(&c).then_some(())
+    });
+    let port = |i: usize| {
+        let ep = listen_endpoint(&c.agents[i]);
+        ep.rsplit(':').next().unwrap().to_owned()
+    };
+    let drop_to = |from: usize, to: usize| {
+        let uid = (AGENT_UID + from as u32).to_string();
+        let port = port(to);
+        rule(&[
+            "-p",
+            "tcp",
+            "-m",
+            "owner",
+            "--uid-owner",
+            &uid,
+            "--dport",
+            &port,
+            "-j",
+            "DROP",
+        ])
+    };
+    let (m20, m21) = (mixed(&c, 2, 0).0, mixed(&c, 2, 1).0);
+    let r_c = mixed(&c, 2, 0).1;
+    let (a2, ra) = mixed(&c, 0, 2);
+    let (b2, rb) = mixed(&c, 1, 2);
+    let round_at_cut = c.plant_round();
+    let mut cut = Chains::new();
+    cut.add("G", "OUTPUT", &[drop_to(0, 1), drop_to(1, 0)]);
+    let t0 = Instant::now();
+    wait_for(
+        "agents 0 and 1 to report the edge gone",
+        Duration::from_secs(10),
+        || (!sees(&c, 0, 1) && !sees(&c, 1, 0)).then_some(()),
+    );
+    let detection = t0.elapsed();
+    std::thread::sleep(Duration::from_secs(3));
+    assert!(
+        !sees(&c, 0, 1) && !sees(&c, 1, 0),
+        "the cut holds: dialing again does not get through it"
+    );
+    assert!(sees(&c, 2, 0) && sees(&c, 2, 1) && sees(&c, 0, 2) && sees(&c, 1, 2));
+    let (m20b, rcb) = mixed(&c, 2, 0);
+    let m21b = mixed(&c, 2, 1).0;
+    let (a2b, rab) = mixed(&c, 0, 2);
+    let (b2b, rbb) = mixed(&c, 1, 2);
+    let lag = 2; // the counters are read one agent at a time, a round apart at most
+    assert!(
+        m20b - m20 + lag >= rcb - r_c && m21b - m21 + lag >= rcb - r_c,
+        "agent 2 lost gossip from 0 or 1 during the cut"
+    );
+    assert!(
+        a2b - a2 + lag >= rab - ra && b2b - b2 + lag >= rbb - rb,
+        "agents 0/1 lost gossip from 2 during the cut"
+    );
+    let round_before_heal = c.plant_round();
+    assert!(
+        round_before_heal > round_at_cut + 10,
+        "the run kept advancing: {round_at_cut} -> {round_before_heal}"
+    );
+    drop(cut);
+    let t1 = Instant::now();
+    wait_for(
+        "agents 0 and 1 to meet again",
+        Duration::from_secs(20),
+        || (sees(&c, 0, 1) && sees(&c, 1, 0)).then_some(()),
+    );
+    let back = t1.elapsed();
+    let m01 = mixed(&c, 0, 1).0;
+    wait_for("0 to mix 1's gossip again", Duration::from_secs(20), || {
+        (mixed(&c, 0, 1).0 > m01 + 20).then_some(())
+    });
+    eprintln!(
+        "gossip pair 0-1 cut at round {round_at_cut}: gone for both in {:.2} s, the run advanced {} rounds during the cut, the pair met again {:.2} s after the heal",
+        detection.as_secs_f64(),
+        round_before_heal - round_at_cut,
+        back.as_secs_f64()
+    );
 }
 
 /// The kinds of node (`peer`, `router`) at the other end of router `k`'s sessions, sorted.

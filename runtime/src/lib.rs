@@ -10,6 +10,7 @@
 //!   implements;
 //! - [`events`]: the bounded queue zenoh callbacks feed, counting what a full queue drops;
 //! - [`session`]: open a zenoh session, or share the embedded run's, and close it in order;
+//! - [`redial`]: with discovery on, dial a gossip-found peer again once its session is lost;
 //! - [`http`]: the status server (`/healthz`, `/state`, `/metrics`) with graceful shutdown;
 //! - [`metrics`]: helpers over prometheus-client and the OpenMetrics content type;
 //! - [`deadline`]: waits that follow each peer's record (pure, fed by the cores);
@@ -29,6 +30,7 @@ mod error;
 pub mod events;
 pub mod http;
 pub mod metrics;
+pub mod redial;
 pub mod session;
 
 pub use drive::{Clock, Core, Ended, Executor, Flow, Input, PRECISE_LEAD, drive};

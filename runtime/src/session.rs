@@ -1,7 +1,11 @@
 //! A daemon's zenoh session: its own, or the one an embedded run shares between roles.
 
+use std::time::Duration;
+
 use protocol::NetOptions;
+use protocol::net::Discovery;
 use protocol::zenoh;
+use protocol::zenoh::internal::runtime::{Runtime, RuntimeBuilder};
 
 use crate::error::{RuntimeError, ZenohResult};
 
@@ -25,6 +29,9 @@ impl From<NetOptions> for Network {
 pub struct SessionHandle {
     session: zenoh::Session,
     owned: bool,
+    /// With discovery on: the zenoh runtime the session was built on (closed after the
+    /// session) and the loop dialing lost gossip peers again ([`crate::redial`]).
+    own_runtime: Option<(Runtime, tokio::task::JoinHandle<()>)>,
 }
 
 impl SessionHandle {
@@ -39,6 +46,7 @@ impl SessionHandle {
             return Ok(Self {
                 session: s.clone(),
                 owned: false,
+                own_runtime: None,
             });
         }
         for configured in &net.listen {
@@ -59,12 +67,37 @@ impl SessionHandle {
                 }
             }
         }
-        let session = zenoh::open(protocol::zenoh_config(net)?)
+        let config = protocol::zenoh_config(net)?;
+        if net.discovery == Discovery::Off {
+            let session = zenoh::open(config).await.zenoh("open a session")?;
+            return Ok(Self {
+                session,
+                owned: true,
+                own_runtime: None,
+            });
+        }
+        // Discovery on: the session is built on a runtime of our own, as `zenoh::open`
+        // does inside (build, init the session on it, start), so that lost gossip peers
+        // can be dialed again through it.
+        let mut runtime = RuntimeBuilder::new(config)
+            .build()
+            .await
+            .zenoh("build the zenoh runtime")?;
+        let session = zenoh::session::init(runtime.clone().into())
             .await
             .zenoh("open a session")?;
+        runtime.start().await.zenoh("start the zenoh runtime")?;
+        let configured = protocol::net::lane_endpoints(&net.connect, net.lossy_lane);
+        let redial = tokio::spawn(crate::redial::run(
+            session.clone(),
+            runtime.clone(),
+            configured,
+            Duration::from_millis(net.lease_ms),
+        ));
         Ok(Self {
             session,
             owned: true,
+            own_runtime: Some((runtime, redial)),
         })
     }
 
@@ -84,8 +117,14 @@ impl SessionHandle {
     /// Closes the session if the daemon opened it (a shared one belongs to its run).
     /// Call it after every publisher, subscriber, queryable and token is undeclared.
     pub async fn close(self) -> Result<(), RuntimeError> {
+        if let Some((_, redial)) = &self.own_runtime {
+            redial.abort();
+        }
         if self.owned {
             self.session.close().await.zenoh("close the session")?;
+        }
+        if let Some((runtime, _)) = self.own_runtime {
+            runtime.close().await.zenoh("close the zenoh runtime")?;
         }
         Ok(())
     }

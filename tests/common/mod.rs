@@ -94,16 +94,34 @@ pub struct Proc {
     pub child: Option<Child>,
     pub log: PathBuf,
     pub out: PathBuf,
+    /// Run as this user id (and group id), from this copy of the binary.
+    pub as_user: Option<(u32, PathBuf)>,
 }
 
 impl Proc {
     pub fn start(args: Vec<String>, log: PathBuf) -> Self {
+        Self::start_as(args, log, None)
+    }
+
+    /// Like [`Self::start`], as user id `uid` when given, so that iptables' `owner`
+    /// match can tell this process's packets from others' on the same address. The
+    /// binary is run from a copy beside `log` (the build directory may not be readable
+    /// by that user), whose directory must let the user create files.
+    pub fn start_as(args: Vec<String>, log: PathBuf, uid: Option<u32>) -> Self {
         let out = log.with_extension("out");
+        let as_user = uid.map(|uid| {
+            let exe = log.with_file_name("netmarl-as-user");
+            if !exe.exists() {
+                std::fs::copy(EXE, &exe).expect("copy the binary for another user");
+            }
+            (uid, exe)
+        });
         let mut p = Self {
             args,
             child: None,
             log,
             out,
+            as_user,
         };
         p.spawn();
         p
@@ -119,7 +137,16 @@ impl Proc {
             .append(true)
             .open(&self.out)
             .unwrap();
-        let child = Command::new(EXE)
+        let mut cmd = match &self.as_user {
+            Some((uid, exe)) => {
+                use std::os::unix::process::CommandExt;
+                let mut c = Command::new(exe);
+                c.uid(*uid).gid(*uid);
+                c
+            }
+            None => Command::new(EXE),
+        };
+        let child = cmd
             .args(&self.args)
             .env("RUST_LOG", protocol::secure::DEFAULT_LOG_FILTER)
             .stdout(out)
