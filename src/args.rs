@@ -96,6 +96,25 @@ pub enum DiscoveryArg {
     Multicast,
 }
 
+impl From<DiscoveryArg> for protocol::net::Discovery {
+    fn from(d: DiscoveryArg) -> Self {
+        match d {
+            DiscoveryArg::Off => Self::Off,
+            DiscoveryArg::Gossip => Self::Gossip,
+            DiscoveryArg::Multicast => Self::Multicast,
+        }
+    }
+}
+
+/// The `--discovery` value that gives `d` (what `up --processes` passes its roles).
+pub fn discovery_flag(d: protocol::net::Discovery) -> &'static str {
+    match d {
+        protocol::net::Discovery::Off => "off",
+        protocol::net::Discovery::Gossip => "gossip",
+        protocol::net::Discovery::Multicast => "multicast",
+    }
+}
+
 /// `--lossy-lane`: whether per-round messages get a best-effort link of their own
 /// (`protocol::net::lane_endpoints`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -133,10 +152,10 @@ impl NetArgs {
         NetOptions {
             listen: self.listen.clone(),
             connect: self.connect.clone(),
-            discovery: match (self.scouting, self.discovery) {
-                (true, _) | (_, DiscoveryArg::Multicast) => protocol::net::Discovery::Multicast,
-                (false, DiscoveryArg::Gossip) => protocol::net::Discovery::Gossip,
-                (false, DiscoveryArg::Off) => protocol::net::Discovery::Off,
+            discovery: if self.scouting {
+                protocol::net::Discovery::Multicast
+            } else {
+                self.discovery.into()
             },
             config_file: self.zenoh_config.clone(),
             lease_ms: self.lease_ms,

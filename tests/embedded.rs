@@ -1,6 +1,7 @@
 //! The embedded run (`netmarl up`'s default mode) against marl-core's simulator: every
 //! role a task of this process, each agent's θ, w and μ compared bit for bit. One shared
-//! session and the secure per-role stack (QUIC, mutual TLS, ACL) must not change a bit.
+//! session, per-role sessions on gossip discovery (`up`'s default) and the secure per-role
+//! stack (QUIC, mutual TLS, ACL) must not change a bit.
 //!
 //! Every run is under a timeout; nothing asserts on speed.
 
@@ -106,6 +107,24 @@ async fn a_shared_session_run_equals_the_simulator() {
     let dir = tempfile::tempdir().unwrap();
     let views = embedded_run("shared", Sessions::Shared, Layout::shared(N), dir.path()).await;
     assert_equals_simulator("shared", &views);
+}
+
+/// `up`'s default wiring: per-role sessions over TCP loopback where every agent dials the
+/// plant only and finds the others by gossip discovery still run the exact algorithm
+/// (each agent waits for its intended neighbours before round 0, so no round lacks one).
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_per_role_run_on_gossip_discovery_equals_the_simulator() {
+    let dir = tempfile::tempdir().unwrap();
+    let base = free_udp_block(N as u16 + 1);
+    let layout = Layout::loopback(N, base, 1)
+        .unwrap()
+        .discovery(protocol::net::Discovery::Gossip);
+    assert_eq!(
+        layout.agent_net(0).connect,
+        vec![layout.plant_listen.clone()]
+    );
+    let views = embedded_run("gossip", Sessions::PerRole, layout, dir.path()).await;
+    assert_equals_simulator("gossip", &views);
 }
 
 /// `up --secure`'s wiring: per-role sessions over mutual TLS with user/password and the

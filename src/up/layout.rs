@@ -6,6 +6,7 @@ use std::path::PathBuf;
 
 use anyhow::{Result, bail};
 use protocol::NetOptions;
+use protocol::net::Discovery;
 use protocol::secure::Role;
 
 /// Endpoints and ports of a loopback deployment.
@@ -15,7 +16,8 @@ pub struct Layout {
     pub plant_listen: String,
     /// Agent i's listen endpoint (`tcp/127.0.0.1:<base + 1 + i>`).
     pub agent_listen: Vec<String>,
-    /// What agent i dials: the plant and every agent j > i (one dialer per edge).
+    /// What agent i dials: the plant only with discovery on (the rest found by gossip),
+    /// else the plant and every agent j > i (one dialer per edge).
     pub agent_connect: Vec<Vec<String>>,
     /// The plant's `/healthz`, `/state`, `/metrics`.
     pub plant_http: SocketAddr,
@@ -25,6 +27,8 @@ pub struct Layout {
     pub keys: Option<PathBuf>,
     /// Every role's [`NetOptions::lossy_lane`] (on unless [`Self::lossy_lane`] turns it off).
     pub lossy_lane: bool,
+    /// Every role's [`NetOptions::discovery`] ([`Self::discovery`]; off as built).
+    pub discovery: Discovery,
 }
 
 impl Layout {
@@ -52,6 +56,7 @@ impl Layout {
             agent_http: (0..n).map(|i| addr(http as usize + 1 + i)).collect(),
             keys: None,
             lossy_lane: false,
+            discovery: Discovery::Off,
         })
     }
 
@@ -67,6 +72,7 @@ impl Layout {
             agent_http: vec![any; n],
             keys: None,
             lossy_lane: false,
+            discovery: Discovery::Off,
         }
     }
 
@@ -76,19 +82,34 @@ impl Layout {
         self
     }
 
+    /// Every role with discovery `d`: on, each agent and the dashboard dial the plant only
+    /// and learn the others' locators from it (gossip); off, the explicit wiring.
+    pub fn discovery(mut self, d: Discovery) -> Self {
+        self.discovery = d;
+        if d != Discovery::Off {
+            for c in &mut self.agent_connect {
+                c.truncate(1.min(c.len()));
+            }
+        }
+        self
+    }
+
     /// The number of agents.
     pub fn n(&self) -> usize {
         self.agent_listen.len()
     }
 
-    /// The dashboard dials the plant and every agent (peers only see direct sessions).
+    /// The dashboard dials the plant and, with discovery off, every agent (peers only see
+    /// direct sessions; with discovery on it finds the agents by gossip).
     pub fn dashboard_net(&self) -> NetOptions {
+        let agents = (self.discovery == Discovery::Off).then_some(&self.agent_listen);
         NetOptions {
             connect: std::iter::once(self.plant_listen.clone())
-                .chain(self.agent_listen.iter().cloned())
+                .chain(agents.into_iter().flatten().cloned())
                 .collect(),
             config_file: self.config(Role::Dashboard),
             lossy_lane: self.lossy_lane,
+            discovery: self.discovery,
             ..NetOptions::default()
         }
     }
@@ -99,6 +120,7 @@ impl Layout {
             listen: vec![self.plant_listen.clone()],
             config_file: self.config(Role::Plant),
             lossy_lane: self.lossy_lane,
+            discovery: self.discovery,
             ..NetOptions::default()
         }
     }
@@ -110,6 +132,7 @@ impl Layout {
             connect: self.agent_connect[i].clone(),
             config_file: self.config(Role::Agent(i)),
             lossy_lane: self.lossy_lane,
+            discovery: self.discovery,
             ..NetOptions::default()
         }
     }
@@ -163,6 +186,29 @@ mod tests {
         assert_eq!(l.agent_http[3], SocketAddr::from(([127, 0, 0, 1], 31004)));
         assert!(Layout::loopback(10, 65530, 1000).is_err());
         assert!(Layout::loopback(10, 1000, 65530).is_err());
+    }
+
+    #[test]
+    fn with_discovery_the_agents_and_the_dashboard_dial_the_plant_only() {
+        let l = Layout::loopback(4, 30000, 31000)
+            .unwrap()
+            .discovery(Discovery::Gossip);
+        for i in 0..4 {
+            assert_eq!(
+                l.agent_net(i).connect,
+                vec!["tcp/127.0.0.1:30000"],
+                "agent {i}"
+            );
+            assert_eq!(l.agent_net(i).discovery, Discovery::Gossip);
+        }
+        assert_eq!(l.dashboard_net().connect, vec!["tcp/127.0.0.1:30000"]);
+        assert_eq!(l.dashboard_net().discovery, Discovery::Gossip);
+        assert_eq!(l.plant_net().discovery, Discovery::Gossip);
+        let off = Layout::loopback(4, 30000, 31000)
+            .unwrap()
+            .discovery(Discovery::Off);
+        assert_eq!(off.agent_net(0).connect.len(), 4);
+        assert_eq!(off.dashboard_net().connect.len(), 5);
     }
 
     #[test]

@@ -13,7 +13,7 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use protocol::RunSpec;
 
-use crate::args::{Lane, SpecArgs};
+use crate::args::{DiscoveryArg, Lane, SpecArgs};
 use crate::roles::dashboard::{DEFAULT_DASHBOARD, read_token, token_from_env, write_token};
 use crate::roles::{runtime, shutdown_signal};
 
@@ -70,6 +70,12 @@ pub struct UpArgs {
     /// on the same port number, QUIC datagrams when secure); `off`: reliable links only.
     #[arg(long, value_enum, default_value_t = Lane::Off, env = "NETMARL_LOSSY_LANE")]
     lossy_lane: Lane,
+    /// How the roles find each other (`--sessions per-role` and `--processes`): `gossip`
+    /// (the default; `off` with --secure) has every agent and the dashboard dial the
+    /// plant only and learn the others' locators from it; `multicast` adds LAN multicast;
+    /// `off` is the explicit wiring, agent i dialing the plant and every agent j > i.
+    #[arg(long, value_enum)]
+    discovery: Option<DiscoveryArg>,
 }
 
 /// How the roles of an embedded run reach zenoh.
@@ -128,8 +134,17 @@ fn prepare(args: &UpArgs, spec: &RunSpec) -> Result<Layout> {
     if args.secure {
         l = l.secure(keys.clone());
     }
+    let shared = !args.processes && args.sessions == Sessions::Shared;
+    if !shared {
+        let default = if args.secure {
+            DiscoveryArg::Off
+        } else {
+            DiscoveryArg::Gossip
+        };
+        l = l.discovery(args.discovery.unwrap_or(default).into());
+    }
     let plan = preflight::Plan {
-        shared_session: !args.processes && args.sessions == Sessions::Shared,
+        shared_session: shared,
         http: true,
         dashboard: (!args.no_dashboard).then_some(args.dashboard),
     };
@@ -174,6 +189,12 @@ fn banner(args: &UpArgs, spec: &RunSpec, l: &Layout) {
         println!(
             "  stepsizes: {} (ARCHITECTURE.md, \"Stepsizes across N\")",
             crate::replicate::step_rule_text(c)
+        );
+    }
+    if l.discovery != protocol::net::Discovery::Off {
+        println!(
+            "  wiring: every agent and the dashboard dial the plant only and find the rest ({} discovery; --discovery off: explicit endpoints)",
+            crate::args::discovery_flag(l.discovery)
         );
     }
     if let Some(dir) = &l.keys {

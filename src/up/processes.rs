@@ -56,6 +56,7 @@ pub fn up_processes(
 /// not differ between `up` and its roles).
 fn lane_flag(c: &mut Command, l: &Layout) {
     c.args(["--lossy-lane", if l.lossy_lane { "on" } else { "off" }]);
+    c.args(["--discovery", crate::args::discovery_flag(l.discovery)]);
 }
 
 /// `netmarl plant` with `up`'s spec flags; its stdout (the final state) is read by `up`.
@@ -80,7 +81,7 @@ fn plant_command(exe: &Path, args: &UpArgs, l: &Layout) -> Command {
     c
 }
 
-/// `netmarl agent --id i`, dialing the plant and every agent j > i.
+/// `netmarl agent --id i`, dialing the plant (and every agent j > i with discovery off).
 fn agent_command(exe: &Path, args: &UpArgs, spec: &RunSpec, l: &Layout, i: usize) -> Command {
     let mut c = Command::new(exe);
     c.args(["agent", "--id", &i.to_string(), "--run", &spec.run])
@@ -102,7 +103,7 @@ fn agent_command(exe: &Path, args: &UpArgs, spec: &RunSpec, l: &Layout, i: usize
     c
 }
 
-/// `netmarl dashboard` dialing every role.
+/// `netmarl dashboard` dialing the plant (and every agent with discovery off).
 fn dashboard_command(
     exe: &Path,
     args: &UpArgs,
