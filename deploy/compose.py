@@ -3,11 +3,13 @@
 
 Services: `plant`, `agent-0` … `agent-(N-1)`, `dashboard`, on one bridge network with
 static addresses (chaos rules cut by IP); with --sites 2, two site networks, a
-`netmarl router` on each and a WAN network between the routers (`two_sites` below). Wiring is explicit, one dialer per edge: the
-plant and every agent listen on 7447; agent i dials the plant and every agent j > i; the
-dashboard dials everybody (peers only see direct sessions). With --discovery gossip (or
-multicast) every role dials the plant only and finds the others by zenoh's gossip
-scouting (plus LAN multicast), each pair dialed by one side. Each service has a named
+`netmarl router` on each and a WAN network between the routers (`two_sites` below). The
+plant and every agent listen on 7447. By default (--discovery gossip) every role dials the
+plant only and finds the others by zenoh's gossip scouting, each pair dialed by one side
+(--discovery multicast adds LAN multicast). --discovery off is the explicit wiring, one
+dialer per edge: agent i dials the plant and every agent j > i, the dashboard dials
+everybody (peers only see direct sessions); the secure stack and the Python plant keep
+it (their default), as neither has been tried on discovery yet. Each service has a named
 volume on /data (checkpoints, history), `init: true`, a restart policy and a healthcheck
 through the binary itself, every 30 s: each check is a `docker exec` (runc starts a process
 in the container), and at every 2 s across the 10 containers of N = 8 those bursts were the
@@ -217,9 +219,10 @@ def main():
                     help="plant clock period (0: barrier rounds, the default)")
     ap.add_argument("--lossy-lane", choices=["on", "off"], default=None,
                     help="--lossy-lane of every role (default: the binary's, off)")
-    ap.add_argument("--discovery", choices=["off", "gossip", "multicast"], default="off",
-                    help="off (default): explicit wiring, agent i dials the plant and every j > i; "
-                         "gossip / multicast: every role dials the plant only and finds the rest")
+    ap.add_argument("--discovery", choices=["off", "gossip", "multicast"], default=None,
+                    help="gossip (the default; off with --secure or --plant python): every role "
+                         "dials the plant only and finds the rest; multicast: gossip and LAN "
+                         "multicast; off: explicit wiring, agent i dials the plant and every j > i")
     ap.add_argument("--secure", action="store_true",
                     help="QUIC endpoints and the key set in ./keys (netmarl keys --mount /keys)")
     ap.add_argument("--sites", type=int, choices=[1, 2], default=1,
@@ -230,12 +233,15 @@ def main():
     a = ap.parse_args()
     if not 2 <= a.n <= 200:
         sys.exit("error: --n must be between 2 and 200")
+    default_discovery = "off" if a.secure or a.plant == "python" or a.sites == 2 else "gossip"
+    if a.discovery is None:
+        a.discovery = default_discovery
     if a.plant == "python" and (a.sites == 2 or a.secure or a.discovery != "off" or a.lossy_lane
                                 or a.period_ms):
         sys.exit("error: --plant python is plain mode only: it takes none of --secure, --sites 2, "
                  "--discovery, --lossy-lane, --period-ms")
     if a.sites == 2:
-        if a.secure or a.discovery != "off" or a.lossy_lane:
+        if a.secure or a.discovery != "off" or a.lossy_lane:  # gossip inside each site, always
             sys.exit("error: --sites 2 takes none of --secure, --discovery, --lossy-lane")
         text = two_sites(a)
         if a.out == "-":
@@ -247,7 +253,7 @@ def main():
     t = "quic" if a.secure else "tcp"
     flag = ((" --secure" if a.secure else "") + (f" --period-ms {a.period_ms}" if a.period_ms else "")
             + (f" --lossy-lane {a.lossy_lane}" if a.lossy_lane else "")
-            + (f" --discovery {a.discovery}" if a.discovery != "off" else "")
+            + (f" --discovery {a.discovery}" if a.discovery != default_discovery else "")
             + (" --plant python" if a.plant == "python" else ""))
     disc = ["--discovery", a.discovery] if a.discovery != "off" else []
     lane = ["--lossy-lane", a.lossy_lane] if a.lossy_lane else []

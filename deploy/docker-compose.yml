@@ -22,6 +22,8 @@ services:
       - '/data'
       - '--start-timeout-ms'
       - '60000'
+      - '--discovery'
+      - 'gossip'
     volumes:
       - plant-data:/data
     networks:
@@ -47,24 +49,12 @@ services:
       - 'tcp/0.0.0.0:7447'
       - '--connect'
       - 'tcp/plant:7447'
-      - '--connect'
-      - 'tcp/agent-1:7447'
-      - '--connect'
-      - 'tcp/agent-2:7447'
-      - '--connect'
-      - 'tcp/agent-3:7447'
-      - '--connect'
-      - 'tcp/agent-4:7447'
-      - '--connect'
-      - 'tcp/agent-5:7447'
-      - '--connect'
-      - 'tcp/agent-6:7447'
-      - '--connect'
-      - 'tcp/agent-7:7447'
       - '--http'
       - '0.0.0.0:8080'
       - '--data-dir'
       - '/data'
+      - '--discovery'
+      - 'gossip'
     volumes:
       - agent-0-data:/data
     networks:
@@ -90,22 +80,12 @@ services:
       - 'tcp/0.0.0.0:7447'
       - '--connect'
       - 'tcp/plant:7447'
-      - '--connect'
-      - 'tcp/agent-2:7447'
-      - '--connect'
-      - 'tcp/agent-3:7447'
-      - '--connect'
-      - 'tcp/agent-4:7447'
-      - '--connect'
-      - 'tcp/agent-5:7447'
-      - '--connect'
-      - 'tcp/agent-6:7447'
-      - '--connect'
-      - 'tcp/agent-7:7447'
       - '--http'
       - '0.0.0.0:8080'
       - '--data-dir'
       - '/data'
+      - '--discovery'
+      - 'gossip'
     volumes:
       - agent-1-data:/data
     networks:
@@ -131,20 +111,12 @@ services:
       - 'tcp/0.0.0.0:7447'
       - '--connect'
       - 'tcp/plant:7447'
-      - '--connect'
-      - 'tcp/agent-3:7447'
-      - '--connect'
-      - 'tcp/agent-4:7447'
-      - '--connect'
-      - 'tcp/agent-5:7447'
-      - '--connect'
-      - 'tcp/agent-6:7447'
-      - '--connect'
-      - 'tcp/agent-7:7447'
       - '--http'
       - '0.0.0.0:8080'
       - '--data-dir'
       - '/data'
+      - '--discovery'
+      - 'gossip'
     volumes:
       - agent-2-data:/data
     networks:
@@ -170,18 +142,12 @@ services:
       - 'tcp/0.0.0.0:7447'
       - '--connect'
       - 'tcp/plant:7447'
-      - '--connect'
-      - 'tcp/agent-4:7447'
-      - '--connect'
-      - 'tcp/agent-5:7447'
-      - '--connect'
-      - 'tcp/agent-6:7447'
-      - '--connect'
-      - 'tcp/agent-7:7447'
       - '--http'
       - '0.0.0.0:8080'
       - '--data-dir'
       - '/data'
+      - '--discovery'
+      - 'gossip'
     volumes:
       - agent-3-data:/data
     networks:
@@ -207,16 +173,12 @@ services:
       - 'tcp/0.0.0.0:7447'
       - '--connect'
       - 'tcp/plant:7447'
-      - '--connect'
-      - 'tcp/agent-5:7447'
-      - '--connect'
-      - 'tcp/agent-6:7447'
-      - '--connect'
-      - 'tcp/agent-7:7447'
       - '--http'
       - '0.0.0.0:8080'
       - '--data-dir'
       - '/data'
+      - '--discovery'
+      - 'gossip'
     volumes:
       - agent-4-data:/data
     networks:
@@ -242,14 +204,12 @@ services:
       - 'tcp/0.0.0.0:7447'
       - '--connect'
       - 'tcp/plant:7447'
-      - '--connect'
-      - 'tcp/agent-6:7447'
-      - '--connect'
-      - 'tcp/agent-7:7447'
       - '--http'
       - '0.0.0.0:8080'
       - '--data-dir'
       - '/data'
+      - '--discovery'
+      - 'gossip'
     volumes:
       - agent-5-data:/data
     networks:
@@ -275,12 +235,12 @@ services:
       - 'tcp/0.0.0.0:7447'
       - '--connect'
       - 'tcp/plant:7447'
-      - '--connect'
-      - 'tcp/agent-7:7447'
       - '--http'
       - '0.0.0.0:8080'
       - '--data-dir'
       - '/data'
+      - '--discovery'
+      - 'gossip'
     volumes:
       - agent-6-data:/data
     networks:
@@ -310,6 +270,8 @@ services:
       - '0.0.0.0:8080'
       - '--data-dir'
       - '/data'
+      - '--discovery'
+      - 'gossip'
     volumes:
       - agent-7-data:/data
     networks:
@@ -335,22 +297,8 @@ services:
       - '/data/dashboard.sqlite'
       - '--connect'
       - 'tcp/plant:7447'
-      - '--connect'
-      - 'tcp/agent-0:7447'
-      - '--connect'
-      - 'tcp/agent-1:7447'
-      - '--connect'
-      - 'tcp/agent-2:7447'
-      - '--connect'
-      - 'tcp/agent-3:7447'
-      - '--connect'
-      - 'tcp/agent-4:7447'
-      - '--connect'
-      - 'tcp/agent-5:7447'
-      - '--connect'
-      - 'tcp/agent-6:7447'
-      - '--connect'
-      - 'tcp/agent-7:7447'
+      - '--discovery'
+      - 'gossip'
     volumes:
       - dashboard-data:/data
     networks:

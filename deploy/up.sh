@@ -2,7 +2,7 @@
 # Brings the compose deployment up: builds netmarl:local (deploy/build-image.sh),
 # writes the compose file for N agents (default 8) and a dashboard token, starts the
 # stack and waits until the dashboard reports every agent alive and the run advancing.
-# Usage: deploy/up.sh [N] [--secure] [--period-ms P] [--lossy-lane on|off] [--discovery gossip|multicast] [--sites 2] [--plant python]
+# Usage: deploy/up.sh [N] [--secure] [--period-ms P] [--lossy-lane on|off] [--discovery gossip|multicast|off] [--sites 2] [--plant python]
 # (deploy/down.sh [N] [--secure | --sites 2 | --plant python] removes it, volumes included).
 # --plant python: the plant service is the Python plant (examples/plant-python, image
 # netmarl-plant-py:local from deploy/build-python-image.sh); plain mode only.
@@ -13,16 +13,20 @@
 # generated/keys/http.token, each container mounting only its own files). --sites 2: two sites (a docker network each), one
 # `netmarl router` per site and a WAN network between the routers only; every role dials
 # its site's router and finds its site's peers by gossip (plant and dashboard at site a).
+# --discovery: how the roles find each other; gossip (the default): every role dials the
+# plant only and learns the others from it; multicast: gossip and LAN multicast; off: the
+# explicit wiring (agent i dials the plant and every j > i). The secure stack and the
+# Python plant default to off.
 set -euo pipefail
 cd "$(dirname "$0")"
 N=8
 SECURE=0
 PERIOD=0
 LANE=""
-DISC=off
+DISC=""
 SITES=1
 PLANT=rust
-USAGE="usage: deploy/up.sh [N] [--secure] [--period-ms P] [--lossy-lane on|off] [--discovery gossip|multicast] [--sites 2] [--plant python]"
+USAGE="usage: deploy/up.sh [N] [--secure] [--period-ms P] [--lossy-lane on|off] [--discovery gossip|multicast|off] [--sites 2] [--plant python]"
 while [ $# -gt 0 ]; do
   case "$1" in
     --secure) SECURE=1 ;;
@@ -47,7 +51,7 @@ while [ $# -gt 0 ]; do
   shift
 done
 if [ "$PLANT" = python ]; then
-  { [ "$SECURE" = 0 ] && [ "$SITES" = 1 ] && [ "$DISC" = off ] && [ -z "$LANE" ] && [ "$PERIOD" = 0 ]; } \
+  { [ "$SECURE" = 0 ] && [ "$SITES" = 1 ] && { [ -z "$DISC" ] || [ "$DISC" = off ]; } && [ -z "$LANE" ] && [ "$PERIOD" = 0 ]; } \
     || { echo "error: --plant python is plain mode only: it takes none of --secure, --sites 2, --discovery, --lossy-lane, --period-ms" >&2; exit 2; }
 fi
 PROJECT="${NETMARL_PROJECT:-netmarl}"
@@ -64,28 +68,26 @@ if [ "$PLANT" = python ]; then
   FILE="generated/docker-compose.python.n$N.yml"
   ./compose.py --n "$N" --port "$PORT" --plant python --out "$FILE"
 elif [ "$SITES" = 2 ]; then
-  { [ "$SECURE" = 0 ] && [ "$DISC" = off ] && [ -z "$LANE" ]; } || { echo "error: --sites 2 takes none of --secure, --discovery, --lossy-lane" >&2; exit 2; }
+  { [ "$SECURE" = 0 ] && [ -z "$DISC" ] && [ -z "$LANE" ]; } || { echo "error: --sites 2 takes none of --secure, --discovery, --lossy-lane" >&2; exit 2; }
   FILE="generated/docker-compose.sites2.n$N.yml"
   ./compose.py --n "$N" --port "$PORT" --sites 2 --period-ms "$PERIOD" --out "$FILE"
 elif [ "$SECURE" = 1 ]; then
   FILE="generated/docker-compose.secure.n$N.yml"
-  ./compose.py --n "$N" --port "$PORT" --secure "${LANE_ARGS[@]}" --out "$FILE"
+  ./compose.py --n "$N" --port "$PORT" --secure --discovery "${DISC:-off}" "${LANE_ARGS[@]}" --out "$FILE"
   # Fresh credentials for every deployment; the CA key is never written.
   ../target/release/netmarl keys --agents "$N" \
     --out generated/keys --mount /keys --force
-elif [ "$DISC" != off ]; then
-  # Every role dials the plant only; the agents and the dashboard find the rest.
-  FILE="generated/docker-compose.$DISC.n$N.yml"
-  ./compose.py --n "$N" --port "$PORT" --discovery "$DISC" --period-ms "$PERIOD" "${LANE_ARGS[@]}" --out "$FILE"
-elif [ "$PERIOD" != 0 ] || [ -n "$LANE" ]; then
-  FILE="generated/docker-compose.clock$PERIOD.lane${LANE:-default}.n$N.yml"
-  ./compose.py --n "$N" --port "$PORT" --period-ms "$PERIOD" "${LANE_ARGS[@]}" --out "$FILE"
 else
-  case "$N" in
-    8) FILE=docker-compose.yml ;;
-    20) FILE=docker-compose.n20.yml ;;
-    *) ./compose.py --n "$N" --port "$PORT" --out "$FILE" ;;
-  esac
+  DISC="${DISC:-gossip}"
+  if [ "$DISC" = gossip ] && [ "$PERIOD" = 0 ] && [ -z "$LANE" ] && [ "$PORT" = 18000 ] && [ "$N" = 8 ]; then
+    FILE=docker-compose.yml
+  elif [ "$DISC" = gossip ] && [ "$PERIOD" = 0 ] && [ -z "$LANE" ] && [ "$PORT" = 18000 ] && [ "$N" = 20 ]; then
+    FILE=docker-compose.n20.yml
+  else
+    # gossip/multicast: every role dials the plant only and finds the rest; off: explicit.
+    FILE="generated/docker-compose.$DISC.clock$PERIOD.lane${LANE:-default}.n$N.yml"
+    ./compose.py --n "$N" --port "$PORT" --discovery "$DISC" --period-ms "$PERIOD" "${LANE_ARGS[@]}" --out "$FILE"
+  fi
 fi
 # A fresh token per deployment, readable only by its owner.
 umask 077
@@ -93,15 +95,17 @@ if [ ! -s generated/dashboard.token ]; then
   head -c 16 /dev/urandom | od -An -tx1 | tr -d ' \n' > generated/dashboard.token
 fi
 printf 'NETMARL_DASHBOARD_TOKEN=%s\n' "$(cat generated/dashboard.token)" > generated/env
-echo "up: $FILE (project $PROJECT, N = $N$([ "$SECURE" = 1 ] && echo ', secure')$([ "$PERIOD" != 0 ] && echo ", clock $PERIOD ms")$([ "$SITES" = 2 ] && echo ', two sites')$([ "$PLANT" = python ] && echo ', Python plant'))"
+echo "up: $FILE (project $PROJECT, N = $N$([ "$SECURE" = 1 ] && echo ', secure')$([ "$PERIOD" != 0 ] && echo ", clock $PERIOD ms")$([ "$SITES" = 2 ] && echo ', two sites')$([ -n "$DISC" ] && [ "$SITES" = 1 ] && echo ", discovery $DISC")$([ "$PLANT" = python ] && echo ', Python plant'))"
+T0="$(date +%s.%N)"
 docker-compose -p "$PROJECT" -f "$FILE" --env-file generated/env up -d --remove-orphans
 echo "up: waiting for the dashboard to see $N agents alive and the run advancing"
 # Secure: the dashboard's reads need the run's HTTP reader token (generated/keys/http.token).
 READER=""
 [ "$SECURE" = 1 ] && READER="$(pwd)/generated/keys/http.token"
-python3 - "$PORT" "$N" "$PROJECT" "$READER" <<'PY'
+python3 - "$PORT" "$N" "$PROJECT" "$READER" "$T0" <<'PY'
 import json, subprocess, sys, time, urllib.request
 port, n, project, reader = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4]
+t0 = float(sys.argv[5])
 headers = {"Authorization": "Bearer " + open(reader).read().strip()} if reader else {}
 def get(path):
     req = urllib.request.Request(f"http://127.0.0.1:{port}/api/v1/{path}", headers=headers)
@@ -119,7 +123,8 @@ while time.time() < deadline:
                 first = r["round"]
             elif r["round"] > first:
                 print(f"up: round {r['round']}, {r['rounds_per_second']:.0f} rounds/s, "
-                      f"{r['agents_alive']}/{n} agents alive and learning")
+                      f"{r['agents_alive']}/{n} agents alive and learning, "
+                      f"{time.time() - t0:.1f} s after docker-compose up")
                 sys.exit(0)
         elif r["round"] and r["round"] > 500 and time.time() - start > 20:
             # Rare (measured: 1 of 10 fresh starts): zenoh leaves one agent's UDP link to
