@@ -79,10 +79,15 @@ elif [ "$SECURE" = 1 ]; then
     --out generated/keys --mount /keys --force
 else
   DISC="${DISC:-gossip}"
-  if [ "$DISC" = gossip ] && [ "$PERIOD" = 0 ] && [ -z "$LANE" ] && [ "$PORT" = 18000 ] && [ "$N" = 8 ]; then
-    FILE=docker-compose.yml
-  elif [ "$DISC" = gossip ] && [ "$PERIOD" = 0 ] && [ -z "$LANE" ] && [ "$PORT" = 18000 ] && [ "$N" = 20 ]; then
-    FILE=docker-compose.n20.yml
+  COMMITTED=""  # the committed files: compose.py's defaults for N = 8 and N = 20
+  if [ "$DISC" = gossip ] && [ "$PERIOD" = 0 ] && [ -z "$LANE" ] && [ "$PORT" = 18000 ]; then
+    case "$N" in
+      8) COMMITTED=docker-compose.yml ;;
+      20) COMMITTED=docker-compose.n20.yml ;;
+    esac
+  fi
+  if [ -n "$COMMITTED" ]; then
+    FILE="$COMMITTED"
   else
     # gossip/multicast: every role dials the plant only and finds the rest; off: explicit.
     FILE="generated/docker-compose.$DISC.clock$PERIOD.lane${LANE:-default}.n$N.yml"

@@ -721,28 +721,46 @@ fn iptables(args: &[&str]) -> bool {
         .is_ok_and(|s| s.success())
 }
 
-/// Drops loopback traffic between two addresses in a chain of our own; healed on drop.
-struct Cut {
-    chain: String,
+/// Drops loopback traffic between addresses `a` and `b` (on INPUT); healed on drop.
+fn cut_between(a: &str, b: &str) -> Chains {
+    let mut cut = Chains::new();
+    cut.add(
+        "T",
+        "INPUT",
+        &[
+            rule(&["-s", a, "-d", b, "-j", "DROP"]),
+            rule(&["-s", b, "-d", a, "-j", "DROP"]),
+        ],
+    );
+    cut
 }
 
-impl Cut {
-    fn new(a: &str, b: &str) -> Self {
-        let chain = format!("NETMARL_T{}", std::process::id() % 100_000);
-        assert!(iptables(&["-N", &chain]), "cannot create chain {chain}");
-        assert!(iptables(&["-I", "INPUT", "-j", &chain]));
-        assert!(iptables(&["-A", &chain, "-s", a, "-d", b, "-j", "DROP"]));
-        assert!(iptables(&["-A", &chain, "-s", b, "-d", a, "-j", "DROP"]));
-        Self { chain }
-    }
+/// Waits until agents 0 and 1 both report the edge between them gone; the time it took.
+fn pair_gone(c: &Cluster) -> Duration {
+    let t0 = Instant::now();
+    wait_for(
+        "agents 0 and 1 to report the edge gone",
+        Duration::from_secs(10),
+        || (!sees(c, 0, 1) && !sees(c, 1, 0)).then_some(()),
+    );
+    t0.elapsed()
 }
 
-impl Drop for Cut {
-    fn drop(&mut self) {
-        iptables(&["-D", "INPUT", "-j", &self.chain]);
-        iptables(&["-F", &self.chain]);
-        iptables(&["-X", &self.chain]);
-    }
+/// Waits until agents 0 and 1 see each other again (the time it took, returned) and 0
+/// mixes 1's gossip again.
+fn pair_back(c: &Cluster) -> Duration {
+    let t1 = Instant::now();
+    wait_for(
+        "agents 0 and 1 to meet again",
+        Duration::from_secs(20),
+        || (sees(c, 0, 1) && sees(c, 1, 0)).then_some(()),
+    );
+    let back = t1.elapsed();
+    let m01 = mixed(c, 0, 1).0;
+    wait_for("0 to mix 1's gossip again", Duration::from_secs(20), || {
+        (mixed(c, 0, 1).0 > m01 + 20).then_some(())
+    });
+    back
 }
 
 fn disagreement(c: &Cluster) -> f64 {
@@ -812,6 +830,7 @@ struct ThirdPairs {
 }
 
 impl ThirdPairs {
+    /// The reading during a cut: agent 2's rounds with its first counter.
     fn read(c: &Cluster) -> Self {
         Self {
             from_0: mixed(c, 2, 0),
@@ -819,6 +838,15 @@ impl ThirdPairs {
             to_0: mixed(c, 0, 2),
             to_1: mixed(c, 1, 2),
         }
+    }
+
+    /// The reading before a cut: agent 2's rounds read again after every counter, so the
+    /// rounds the four reads take (a few at the cut tests' 1,000-2,000 rounds/s) are not
+    /// taken for lost gossip.
+    fn read_before(c: &Cluster) -> Self {
+        let mut t = Self::read(c);
+        t.from_0.1 = mixed(c, 2, 0).1;
+        t
     }
 
     /// Asserts that between 2 and either of 0, 1 at most `slack` of the rounds from `before`
@@ -866,16 +894,10 @@ fn an_os_level_link_cut_is_detected_the_rest_keeps_exchanging_and_the_heal_resto
     c.wait_round(500, Duration::from_secs(120));
     let before = mean_disagreement(&c, 20);
     assert!(sees(&c, 0, 1) && sees(&c, 1, 0));
-    let third = ThirdPairs::read(&c);
+    let third = ThirdPairs::read_before(&c);
     let round_at_cut = c.plant_round();
-    let cut = Cut::new("127.0.0.10", "127.0.0.11");
-    let t0 = Instant::now();
-    wait_for(
-        "agents 0 and 1 to report the edge gone",
-        Duration::from_secs(10),
-        || (!sees(&c, 0, 1) && !sees(&c, 1, 0)).then_some(()),
-    );
-    let detection = t0.elapsed();
+    let cut = cut_between("127.0.0.10", "127.0.0.11");
+    let detection = pair_gone(&c);
     std::thread::sleep(Duration::from_secs(4));
     let during = mean_disagreement(&c, 20);
     let round_before_heal = c.plant_round();
@@ -885,15 +907,7 @@ fn an_os_level_link_cut_is_detected_the_rest_keeps_exchanging_and_the_heal_resto
         "the run kept advancing: {round_at_cut} -> {round_before_heal}"
     );
     drop(cut);
-    let t1 = Instant::now();
-    wait_for("the edge to come back", Duration::from_secs(20), || {
-        (sees(&c, 0, 1) && sees(&c, 1, 0)).then_some(())
-    });
-    let back = t1.elapsed();
-    let m01 = mixed(&c, 0, 1).0;
-    wait_for("0 to mix 1's gossip again", Duration::from_secs(20), || {
-        (mixed(&c, 0, 1).0 > m01 + 20).then_some(())
-    });
+    let back = pair_back(&c);
     let recovered = wait_for(
         "disagreement back to its pre-fault level",
         Duration::from_secs(60),
@@ -1692,17 +1706,11 @@ fn a_pair_cut_under_gossip_discovery_meets_again_after_the_heal() {
             "DROP",
         ])
     };
-    let third = ThirdPairs::read(&c);
+    let third = ThirdPairs::read_before(&c);
     let round_at_cut = c.plant_round();
     let mut cut = Chains::new();
     cut.add("G", "OUTPUT", &[drop_to(0, 1), drop_to(1, 0)]);
-    let t0 = Instant::now();
-    wait_for(
-        "agents 0 and 1 to report the edge gone",
-        Duration::from_secs(10),
-        || (!sees(&c, 0, 1) && !sees(&c, 1, 0)).then_some(()),
-    );
-    let detection = t0.elapsed();
+    let detection = pair_gone(&c);
     std::thread::sleep(Duration::from_secs(3));
     assert!(
         !sees(&c, 0, 1) && !sees(&c, 1, 0),
@@ -1719,17 +1727,7 @@ fn a_pair_cut_under_gossip_discovery_meets_again_after_the_heal() {
         "the run kept advancing: {round_at_cut} -> {round_before_heal}"
     );
     drop(cut);
-    let t1 = Instant::now();
-    wait_for(
-        "agents 0 and 1 to meet again",
-        Duration::from_secs(20),
-        || (sees(&c, 0, 1) && sees(&c, 1, 0)).then_some(()),
-    );
-    let back = t1.elapsed();
-    let m01 = mixed(&c, 0, 1).0;
-    wait_for("0 to mix 1's gossip again", Duration::from_secs(20), || {
-        (mixed(&c, 0, 1).0 > m01 + 20).then_some(())
-    });
+    let back = pair_back(&c);
     eprintln!(
         "gossip pair 0-1 cut at round {round_at_cut}: gone for both in {:.2} s, the run advanced {} rounds during the cut, the pair met again {:.2} s after the heal",
         detection.as_secs_f64(),

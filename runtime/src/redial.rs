@@ -57,7 +57,6 @@ struct Remembered {
 #[derive(Debug)]
 pub struct Redial<K> {
     peers: BTreeMap<K, Remembered>,
-    ours: HashSet<String>,
     configured: HashSet<String>,
     forget_after: Duration,
     cap: usize,
@@ -69,7 +68,6 @@ impl<K: Ord + Clone> Redial<K> {
     pub fn new(configured: &[String], forget_after: Duration, cap: usize) -> Self {
         Self {
             peers: BTreeMap::new(),
-            ours: HashSet::new(),
             configured: configured.iter().map(|e| bare(e).to_owned()).collect(),
             forget_after,
             cap: cap.max(1),
@@ -86,10 +84,10 @@ impl<K: Ord + Clone> Redial<K> {
         ours: &[String],
         links: &[LinkSeen<K>],
     ) -> Vec<(K, Vec<String>)> {
-        self.ours = ours.iter().map(|l| bare(l).to_owned()).collect();
+        let ours: HashSet<&str> = ours.iter().map(|l| bare(l)).collect();
         let connected: BTreeSet<&K> = links.iter().map(|l| &l.peer).collect();
         for link in links {
-            if self.ours.contains(bare(&link.src)) || self.configured.contains(bare(&link.dst)) {
+            if ours.contains(bare(&link.src)) || self.configured.contains(bare(&link.dst)) {
                 continue; // the peer dialed us, or zenoh retries this endpoint itself
             }
             let p = self
@@ -227,6 +225,18 @@ mod tests {
         Redial::new(&[PLANT.to_owned()], at(600), 16)
     }
 
+    /// A redial that has seen this side's link to peer 2's listener 7002 at time 0.
+    fn dialed_2_at_7002() -> (Redial<u8>, [String; 1]) {
+        let mut r = redial();
+        let ours = [OURS.to_owned()];
+        r.look(
+            at(0),
+            &ours,
+            &[link(2, "tcp/127.0.0.1:50001", "tcp/127.0.0.1:7002")],
+        );
+        (r, ours)
+    }
+
     #[test]
     fn a_peer_this_side_dialed_is_dialed_again_once_its_session_is_gone() {
         let mut r = redial();
@@ -279,13 +289,7 @@ mod tests {
 
     #[test]
     fn a_peer_lost_for_longer_than_forget_after_is_forgotten() {
-        let mut r = redial();
-        let ours = [OURS.to_owned()];
-        r.look(
-            at(0),
-            &ours,
-            &[link(2, "tcp/127.0.0.1:50001", "tcp/127.0.0.1:7002")],
-        );
+        let (mut r, ours) = dialed_2_at_7002();
         for s in 1..=600 {
             r.dialed(&2);
             assert_eq!(r.look(at(s), &ours, &[]).len(), 1, "still dialed at {s} s");
@@ -297,13 +301,7 @@ mod tests {
 
     #[test]
     fn an_address_another_peer_answers_on_is_not_the_lost_peers_any_more() {
-        let mut r = redial();
-        let ours = [OURS.to_owned()];
-        r.look(
-            at(0),
-            &ours,
-            &[link(2, "tcp/127.0.0.1:50001", "tcp/127.0.0.1:7002")],
-        );
+        let (mut r, ours) = dialed_2_at_7002();
         // Agent 2 restarted on the same port under a new zid (9).
         let restarted = [link(9, "tcp/127.0.0.1:50009", "tcp/127.0.0.1:7002")];
         assert!(r.look(at(1), &ours, &restarted).is_empty());

@@ -87,9 +87,8 @@ impl Layout {
     pub fn discovery(mut self, d: Discovery) -> Self {
         self.discovery = d;
         if d != Discovery::Off {
-            for c in &mut self.agent_connect {
-                c.truncate(1.min(c.len()));
-            }
+            // The plant's endpoint comes first in every list.
+            self.agent_connect.iter_mut().for_each(|c| c.truncate(1));
         }
         self
     }
