@@ -57,6 +57,9 @@ struct Faults {
     lossy: Option<usize>,
     /// Probability that a per-round message arrives [`LATE_BY`] late instead.
     late: f64,
+    /// Each per-round message takes up to this much longer than a hop, drawn uniformly:
+    /// delays that spread, as on a host whose cores are all busy.
+    jitter: Duration,
 }
 
 /// How late a late message arrives: past every adaptive wait, within the fixed deadlines.
@@ -157,6 +160,9 @@ impl System {
         let mut at = self.now + HOP;
         if droppable && f.late > 0.0 && self.rng.random_bool(f.late) {
             at += LATE_BY;
+        }
+        if droppable && !f.jitter.is_zero() {
+            at += f.jitter.mul_f64(self.rng.random::<f64>());
         }
         let id = self.payloads.len();
         self.payloads.push(Some(msg));
@@ -576,7 +582,7 @@ fn one_lossy_agent_is_missing_edges_not_the_pace_of_the_run() {
     let lossy = Faults {
         loss: 0.2,
         lossy: Some(0),
-        late: 0.0,
+        ..Faults::default()
     };
     let clean = run(Timing::default(), Faults::default());
     let adaptive = run(Timing::default(), lossy);
@@ -620,8 +626,8 @@ fn one_lossy_agent_is_missing_edges_not_the_pace_of_the_run() {
 fn late_messages_are_counted_per_edge_and_never_used() {
     let faults = Faults {
         loss: 0.0,
-        lossy: None,
         late: 0.05,
+        ..Faults::default()
     };
     let mut sys = System::new(config(5, WeightRule::Uniform), 300, faults);
     sys.run_to_end(5_000_000);
@@ -662,4 +668,62 @@ fn late_messages_are_counted_per_edge_and_never_used() {
         );
         assert!(a.agent().w().iter().all(|x| x.is_finite()));
     }
+}
+
+/// Sums every agent's per-neighbour gossip counters: (delivered, missing, late).
+fn edge_totals(sys: &System) -> (u64, u64, u64) {
+    let mut t = (0, 0, 0);
+    for i in 0..sys.n() {
+        for e in sys.agent(i).view().edges.values() {
+            t = (t.0 + e.delivered, t.1 + e.missing, t.2 + e.late);
+        }
+    }
+    t
+}
+
+/// Issue 14 on the cores: links that deliver everything, but with delays that spread over
+/// tens of milliseconds (22 containers on two cores delivered gossip that way, and lost
+/// 14 to 50 % of it to closed rounds). A burst of loss first marks every record; once the
+/// loss ends, the waits must come back to what the delays need, so the run mixes every
+/// message again. A late message is evidence of a slow link, not of a lossy one: it must
+/// not keep the record marked, nor the wait below the delays it shows.
+#[test]
+fn spread_delays_cost_no_messages_once_a_loss_burst_ends() {
+    let faults = Faults {
+        loss: 0.2,
+        jitter: Duration::from_millis(20),
+        ..Faults::default()
+    };
+    // Every pair every round: each record sees a message a round.
+    let cfg = RunConfig {
+        topology: TopologySpec::Full,
+        ..config(6, WeightRule::Metropolis)
+    };
+    let mut sys = System::new(cfg, 1_000, faults);
+    sys.run_until_round(200, 5_000_000);
+    let burst = edge_totals(&sys);
+    assert!(
+        burst.1 > 0 && burst.2 > 0,
+        "the burst cost messages: {burst:?}"
+    );
+    sys.faults.loss = 0.0;
+    // Settling: a record is clean again after PROBATION messages without a loss.
+    sys.run_until_round(400, 5_000_000);
+    let before = edge_totals(&sys);
+    sys.run_to_end(5_000_000);
+    let after = edge_totals(&sys);
+    let (delivered, missing, late) = (after.0 - before.0, after.1 - before.1, after.2 - before.2);
+    eprintln!(
+        "after the burst (rounds 400 to the end): delivered {delivered}, missing {missing}, late {late}; during it {burst:?}"
+    );
+    // At most the chaos suite's 1 %: a round can still close before a message that a
+    // neighbour sent late (it finished its own previous round first). Under the rule that
+    // counted a late message as a miss, 78 % of them missed (2,073 delivered, 7,322
+    // missing, 6,706 of those late): every record stayed marked, each wait at the p90 of
+    // what had come within it, which fell with every round.
+    assert!(delivered > 0);
+    assert!(
+        (missing + late) * 100 <= delivered,
+        "a link that loses nothing keeps its messages: {delivered} delivered, {missing} missing, {late} late"
+    );
 }

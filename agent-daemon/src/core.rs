@@ -629,7 +629,7 @@ impl AgentCore {
     /// feeds its record; whether any expected one was missing.
     fn record_edges(&mut self, wait: &GossipWait) -> bool {
         let mut timed_out = false;
-        for &(j, _) in &wait.intended {
+        for &(j, until) in &wait.intended {
             let arrived = self
                 .inbox
                 .get(&(j, wait.round))
@@ -650,7 +650,7 @@ impl AgentCore {
                     // A neighbour known gone is not a lossy link; its record is kept.
                     if self.alive.contains(&j) {
                         timed_out = true;
-                        self.records[j].missed();
+                        self.records[j].missed(until.saturating_sub(wait.started));
                     }
                 }
             }
@@ -1701,8 +1701,10 @@ mod tests {
         assert_eq!(rig.core.wake_at(), Some(started + tight));
         let out = rig.fire();
         assert_eq!(view(&out).missing, [2]);
-        // Its round-7 message comes 10 ms after the round began: late, never mixed, and
-        // not a sample: the next wait is the same.
+        // Its round-7 message comes 10 ms after the round began: late, never mixed. It
+        // takes round 7's miss back (round 6's stands, so the record stays marked) and
+        // counts as a delay of what was waited: one sample in six, over the p90, so the
+        // next wait is that plus the slack.
         rig.now = started + Duration::from_millis(10);
         let out = rig.gossip(2, 7);
         let v = view(&out);
@@ -1712,7 +1714,7 @@ mod tests {
         rig.step(8);
         rig.reward(8);
         rig.gossip(1, 8);
-        assert_eq!(rig.core.wake_at(), Some(started + tight));
+        assert_eq!(rig.core.wake_at(), Some(started + tight + SLACK));
         // Agent 1, clean all along, never waited on: one that delivers ends the round.
         let out = rig.gossip(2, 8);
         assert!(!rig.core.is_waiting());

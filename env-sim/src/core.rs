@@ -773,7 +773,7 @@ impl PlantCore {
                     edge.missing += 1;
                     // An agent known gone is not a lossy link; its record is kept.
                     if self.alive.contains(&i) {
-                        rec.missed();
+                        rec.missed(self.until[i].saturating_sub(c.started));
                     }
                 }
             }

@@ -18,10 +18,15 @@
 //! the first miss of a link that turned lossy costs that much once. Once a peer has
 //! missed, waiting beyond its usual delay mostly waits for a message the link dropped (a
 //! best-effort link never retransmits), so the wait tightens to its delays' p90 plus
-//! [`SLACK`], floored at [`FLOOR_LOSSY`] for scheduling noise. A late message (one that
-//! arrived after its round closed) is counted and marks the record, but its delay is not
-//! a sample ([`PeerRecord::late`] says why): a link that turned slow beyond its wait
-//! shows as missing and late edges, never as a stall.
+//! [`SLACK`], floored at [`FLOOR_LOSSY`] for scheduling noise.
+//!
+//! A late message (one that arrived after its round closed) was not lost: the miss its
+//! round recorded is taken back, and the message counts as a delay of at least what was
+//! waited for it (a right-censored sample; [`PeerRecord::late`] says why not its measured
+//! delay). So a link that delivers everything, only slowly or with delays that spread (a
+//! host whose cores are all busy), keeps a clean record and its waits follow its delays,
+//! while a link that drops messages is still waited for tightly. A link slower than its
+//! wait shows as late edges, never as a stall.
 
 use std::collections::VecDeque;
 use std::time::Duration;
@@ -106,31 +111,59 @@ pub struct PeerRecord {
     delays: DelayWindow,
     /// Messages in time since the last miss; `None`: it never missed.
     since_miss: Option<u64>,
+    /// The latest round's miss, until the next round's outcome: taken back if its message
+    /// comes late.
+    pending: Option<Miss>,
     /// The wait the record gives, refreshed on every change.
     p_hi: Duration,
+}
+
+/// A round that closed without the peer's message.
+#[derive(Clone, Copy, Debug)]
+struct Miss {
+    /// How long the round waited for it.
+    waited: Duration,
+    /// The record's count before the miss.
+    since_miss: Option<u64>,
 }
 
 impl PeerRecord {
     /// Its message came in time, `delay` after the round's wait began.
     pub fn arrived(&mut self, delay: Duration) {
+        self.pending = None;
         self.delays.push(delay);
         if let Some(n) = &mut self.since_miss {
             *n += 1;
         }
         self.p_hi = self.delays.quantile(QUANTILE);
     }
-    /// Its message came after the round closed. Its delay is not a sample: the waits of
+    /// Its message came after the latest round closed without it (the round recorded a
+    /// [`missed`](Self::missed)). The miss is taken back: the link delivered. The message
+    /// counts as a delay of what was waited for it, a lower bound of its delay: over a
+    /// window with at most 10 % such samples the nearest-rank p90 is the one of the true
+    /// delays; with more it is one of the waits that were too short, and the wait rises
+    /// [`SLACK`] above it, until at most 10 % come late. The measured delay is not the sample: the waits of
     /// the peers of a round are coupled (an agent that waited longer answers the plant
-    /// later, and the plant's next round starts later for everyone), so feeding late
+    /// later, and the plant's next round starts later for everyone), so feeding whole late
     /// delays back made each late message raise the next wait by the margin, until every
-    /// wait sat at its cap (measured: 20 % loss on one of 8 agents, waits of 400 ms and
-    /// 3 % of the fault-free pace). A link that turned slow shows as missing and late
-    /// edges instead; its in-time deliveries still raise its wait.
+    /// wait sat at its cap (measured: 20 % loss on one of 8 agents, waits of 400 ms and 3 %
+    /// of the fault-free pace). Before this rule a late message marked the record as a
+    /// miss does: on a loaded host (22 containers on two cores) every record then stayed
+    /// marked, its wait sat at the p90 of the delays that had come within it, below the
+    /// delays themselves, and 14 to 50 % of the gossip reached closed rounds.
     pub fn late(&mut self) {
-        self.since_miss = Some(0);
+        if let Some(miss) = self.pending.take() {
+            self.delays.push(miss.waited);
+            self.since_miss = miss.since_miss;
+            self.p_hi = self.delays.quantile(QUANTILE);
+        }
     }
-    /// A round closed without its message.
-    pub fn missed(&mut self) {
+    /// A round closed without its message, after waiting `waited` for it.
+    pub fn missed(&mut self, waited: Duration) {
+        self.pending = Some(Miss {
+            waited,
+            since_miss: self.since_miss,
+        });
         self.since_miss = Some(0);
     }
     /// None of its last [`PROBATION`] messages missed.
@@ -194,7 +227,7 @@ mod tests {
         assert!(p.clean());
         assert_eq!(p.wait(Deadlines::Adaptive, cap, FLOOR_CLEAN), FLOOR_CLEAN);
         assert_eq!(p.wait(Deadlines::Fixed, cap, FLOOR_CLEAN), cap);
-        p.missed();
+        p.missed(FLOOR_CLEAN);
         assert!(!p.clean());
         assert_eq!(p.wait(Deadlines::Adaptive, cap, FLOOR_CLEAN), FLOOR_LOSSY);
         // Slow deliveries raise the wait, up to the cap.
@@ -202,11 +235,53 @@ mod tests {
             p.arrived(ms(5));
         }
         assert_eq!(p.wait(Deadlines::Adaptive, cap, FLOOR_CLEAN), ms(5) + SLACK);
-        // A late message marks the record but is not a sample: the wait stays.
-        p.late();
-        assert!(!p.clean());
-        assert_eq!(p.wait(Deadlines::Adaptive, cap, FLOOR_CLEAN), ms(5) + SLACK);
         // PROBATION messages in time make the record clean again.
+        for _ in 0..PROBATION {
+            p.arrived(ms(1));
+        }
+        assert!(p.clean());
+    }
+
+    #[test]
+    fn a_late_message_takes_its_miss_back_and_counts_as_what_was_waited() {
+        let cap = ms(400);
+        let mut p = PeerRecord::default();
+        for _ in 0..WINDOW {
+            p.arrived(ms(1));
+        }
+        // Missed, then it came: the record is as clean as before, the wait unchanged.
+        p.missed(FLOOR_CLEAN);
+        assert!(!p.clean());
+        p.late();
+        assert!(p.clean());
+        assert_eq!(p.wait(Deadlines::Adaptive, cap, FLOOR_CLEAN), FLOOR_CLEAN);
+        // A late message with no miss of the latest round to take back changes nothing.
+        p.arrived(ms(1));
+        p.late();
+        assert!(p.clean());
+        // Delays that spread to 20 ms, then a real loss (its message never comes): a
+        // lossy record. While at most 10 % come late the wait is the p90 of the delays.
+        for i in 0..WINDOW as u64 {
+            p.arrived(ms(1 + i % 20));
+        }
+        p.missed(FLOOR_CLEAN);
+        assert!(!p.clean());
+        assert_eq!(
+            p.wait(Deadlines::Adaptive, cap, FLOOR_CLEAN),
+            ms(18) + SLACK
+        );
+        // Every message late at that wait: the wait never falls, and rises past the
+        // delays the window holds, a SLACK at a time.
+        let mut wait = p.wait(Deadlines::Adaptive, cap, FLOOR_CLEAN);
+        for _ in 0..WINDOW {
+            p.missed(wait);
+            p.late();
+            let next = p.wait(Deadlines::Adaptive, cap, FLOOR_CLEAN);
+            assert!(next >= wait && next <= wait + SLACK, "{wait:?} -> {next:?}");
+            wait = next;
+        }
+        assert!(wait > ms(20) + SLACK, "{wait:?}");
+        // The late ones took their misses back: PROBATION after the loss, it is clean.
         for _ in 0..PROBATION {
             p.arrived(ms(1));
         }
