@@ -21,16 +21,19 @@ pub struct NetArgs {
     /// Endpoint to listen on (repeatable), e.g. tcp/127.0.0.1:7447.
     #[arg(short = 'l', long = "listen")]
     listen: Vec<String>,
-    /// Endpoint to dial (repeatable). An agent dials the plant and every agent with a
-    /// higher id: peers do not relay, so two agents without a session never hear each
-    /// other (each then reports the other unreachable). Or dial only the plant with
-    /// --discovery gossip.
+    /// Endpoint to dial (repeatable). With discovery (the default) one is enough: the
+    /// plant's, or the site's router's; the other processes are found through it. With
+    /// --discovery off an agent dials the plant and every agent with a higher id: peers
+    /// do not relay, so two agents without a session never hear each other (each then
+    /// reports the other unreachable).
     #[arg(short = 'e', long = "connect")]
     connect: Vec<String>,
-    /// How to find peers beyond the endpoints dialed: `off` (explicit wiring), `gossip`
-    /// (learn the other agents from the peers dialed: give an agent only the plant's
-    /// locator), `multicast` (gossip and LAN multicast, e.g. one docker bridge).
-    #[arg(long, value_enum, default_value_t = DiscoveryArg::Off, env = "NETMARL_DISCOVERY")]
+    /// How to find peers beyond the endpoints dialed: `gossip` (the default: learn the
+    /// other processes from the peers dialed, so an agent needs only the plant's or a
+    /// router's locator), `multicast` (gossip and LAN multicast, e.g. one docker bridge),
+    /// `off` (explicit wiring: only the endpoints dialed; use it for a full endpoint list,
+    /// as a pair that both sides dial can be left split).
+    #[arg(long, value_enum, default_value_t = DiscoveryArg::Gossip, env = "NETMARL_DISCOVERY")]
     discovery: DiscoveryArg,
     /// Same as `--discovery multicast`.
     #[arg(long, env = "NETMARL_SCOUTING")]

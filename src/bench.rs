@@ -246,6 +246,7 @@ fn processes_run(n: usize, rounds: u64, l: &Layout, dir: &std::path::Path) -> Re
             c.args(["--connect", e]);
         }
         c.args(["--lossy-lane", lane]);
+        c.args(["--discovery", crate::args::discovery_flag(l.discovery)]);
         c.arg("--data-dir")
             .arg(dir)
             .stdout(out(&format!("agent{i}.out"))?)
@@ -267,6 +268,8 @@ fn processes_run(n: usize, rounds: u64, l: &Layout, dir: &std::path::Path) -> Re
             &l.plant_listen,
             "--lossy-lane",
             lane,
+            "--discovery",
+            crate::args::discovery_flag(l.discovery),
         ])
         .arg("--data-dir")
         .arg(dir)

@@ -64,7 +64,7 @@ pub fn run(args: KeysArgs) -> Result<ExitCode> {
     let plant = Role::Plant.config_file(&m.mount);
     let agent = Role::Agent(0).config_file(&m.mount);
     println!(
-        "  start each process with its config and quic/ endpoints, e.g.\n    netmarl plant --run {} --n {} --zenoh-config {} --listen quic/0.0.0.0:7447\n    netmarl agent --run {} --id 0 --zenoh-config {} --listen quic/0.0.0.0:7448 --connect quic/<plant>:7447 --connect quic/<agent-1>:7448 …\n  each agent dials the plant and every agent with a higher id (peers do not relay: agents without a session between them never hear each other)",
+        "  start each process with its config and quic/ endpoints, e.g.\n    netmarl plant --run {} --n {} --zenoh-config {} --listen quic/0.0.0.0:7447 --discovery off\n    netmarl agent --run {} --id 0 --zenoh-config {} --listen quic/0.0.0.0:7448 --discovery off --connect quic/<plant>:7447 --connect quic/<agent-1>:7448 …\n  explicit wiring (discovery has not been tried with the ACL yet): each agent dials the plant and every agent with a higher id (peers do not relay: agents without a session between them never hear each other)",
         m.run,
         m.agents,
         plant.display(),

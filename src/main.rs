@@ -30,7 +30,7 @@ enum Command {
     Agent(agent::AgentArgs),
     /// Run the dashboard: REST API, Prometheus metrics, history and the live page.
     Dashboard(dashboard::DashboardArgs),
-    /// Run a zenoh router (no run state): a site's roles dial it (with --discovery gossip),
+    /// Run a zenoh router (no run state): a site's roles dial it (with discovery on, the default),
     /// and its --connect endpoints are the other sites' routers; serves /healthz, /metrics
     /// and /state.
     Router(router::RouterArgs),

@@ -555,7 +555,8 @@ impl Roles {
         self.start(args, extra)
     }
 
-    /// `netmarl agent --id i`: agent 0 dials the plant and agent 1, agent 1 the plant.
+    /// `netmarl agent --id i --discovery off`: agent 0 dials the plant and agent 1, agent 1
+    /// the plant.
     fn agent(&mut self, i: u16, extra: &[&str]) -> Proc {
         let s = |x: &str| x.to_owned();
         let mut args = vec![
@@ -570,6 +571,8 @@ impl Roles {
             self.http(1 + i).to_string(),
             s("--data-dir"),
             self.data.display().to_string(),
+            s("--discovery"),
+            s("off"),
         ];
         if i == 0 {
             args.extend([s("--connect"), self.endpoint(2)]);
@@ -577,7 +580,8 @@ impl Roles {
         self.start(args, extra)
     }
 
-    /// `netmarl dashboard` dialing every role, its history in the data directory.
+    /// `netmarl dashboard --discovery off` dialing every role, its history in the data
+    /// directory.
     fn dashboard(&mut self, extra: &[&str]) -> Proc {
         let s = |x: &str| x.to_owned();
         let mut args = vec![
@@ -586,6 +590,8 @@ impl Roles {
             self.dashboard.to_string(),
             s("--db"),
             self.data.join("dashboard.sqlite").display().to_string(),
+            s("--discovery"),
+            s("off"),
         ];
         for k in 0..3 {
             args.extend([s("--connect"), self.endpoint(k)]);

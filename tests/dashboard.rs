@@ -62,10 +62,9 @@ fn the_dashboard_reports_what_the_agents_report_and_keeps_history_across_a_resta
         s(&"--token-file"),
         d.join("token").display().to_string(),
     ];
-    for p in 0..=N as u16 {
-        dash_args.push(s(&"--connect"));
-        dash_args.push(format!("tcp/127.0.0.1:{}", base + p));
-    }
+    // The plant's locator only: the dashboard finds the agents by discovery (the default).
+    dash_args.push(s(&"--connect"));
+    dash_args.push(format!("tcp/127.0.0.1:{base}"));
     let mut dashboard = Proc::start(dash_args.clone(), d.join("dashboard.log"));
     let logs = || {
         let mut out = String::new();

@@ -76,6 +76,12 @@ impl SessionHandle {
                 own_runtime: None,
             });
         }
+        if net.connect.len() > 1 {
+            tracing::warn!(
+                endpoints = net.connect.len(),
+                "discovery is on and several endpoints are dialed: discovery dials the peers it finds too, and a pair that both sides dial can be left split; give one rendezvous (the plant's or a router's locator), or --discovery off for an explicit endpoint list"
+            );
+        }
         // Discovery on: the session is built on a runtime of our own, as `zenoh::open`
         // does inside (build, init the session on it, start), so that lost gossip peers
         // can be dialed again through it.
