@@ -219,6 +219,10 @@ def main():
                     help="plant clock period (0: barrier rounds, the default)")
     ap.add_argument("--lossy-lane", choices=["on", "off"], default=None,
                     help="--lossy-lane of every role (default: the binary's, off)")
+    ap.add_argument("--deadlines", choices=["adaptive", "loaded", "fixed"], default="adaptive",
+                    help="the run spec's waits (netmarl plant --deadlines); loaded: a message late "
+                         "within the clean floor is slow, not lost (the committed N = 20 file: "
+                         "22 containers on two cores)")
     ap.add_argument("--discovery", choices=["off", "gossip", "multicast"], default=None,
                     help="gossip (the default; off with --secure or --plant python): every role "
                          "dials the plant only and finds the rest; multicast: gossip and LAN "
@@ -253,6 +257,7 @@ def main():
     t = "quic" if a.secure else "tcp"
     flag = ((" --secure" if a.secure else "") + (f" --period-ms {a.period_ms}" if a.period_ms else "")
             + (f" --lossy-lane {a.lossy_lane}" if a.lossy_lane else "")
+            + (f" --deadlines {a.deadlines}" if a.deadlines != "adaptive" else "")
             + (f" --discovery {a.discovery}" if a.discovery != default_discovery else "")
             + (" --plant python" if a.plant == "python" else ""))
     disc = ["--discovery", a.discovery]
@@ -263,6 +268,7 @@ def main():
         "plant", "--n", str(a.n), "--topology", a.topology,
         "--checkpoint-every", str(a.checkpoint_every),
         *(["--period-ms", str(a.period_ms)] if a.period_ms else []),
+        *(["--deadlines", a.deadlines] if a.deadlines != "adaptive" else []),
         "--listen", f"{t}/0.0.0.0:7447", "--http", "0.0.0.0:8080", "--data-dir", "/data",
         "--start-timeout-ms", "60000", *lane, *disc], "plant-data", secure=a.secure))
     for i in range(a.n):

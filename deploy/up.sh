@@ -79,7 +79,10 @@ elif [ "$SECURE" = 1 ]; then
     --out generated/keys --mount /keys --force
 else
   DISC="${DISC:-gossip}"
-  COMMITTED=""  # the committed files: compose.py's defaults for N = 8 and N = 20
+  # The committed files: compose.py's defaults for N = 8, and for N = 20 with
+  # --deadlines loaded (22 containers on two cores: delays spread, a late message within
+  # the clean floor is slow, not lost; ARCHITECTURE.md, "Deadlines that follow the network").
+  COMMITTED=""
   if [ "$DISC" = gossip ] && [ "$PERIOD" = 0 ] && [ -z "$LANE" ] && [ "$PORT" = 18000 ]; then
     case "$N" in
       8) COMMITTED=docker-compose.yml ;;

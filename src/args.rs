@@ -237,7 +237,9 @@ pub struct SpecArgs {
     #[arg(long, default_value_t = 0)]
     period_ms: u64,
     /// Waits: adaptive (each peer is waited for as long as its recent delays justify,
-    /// capped by the deadlines above) or fixed (always the full deadline).
+    /// capped by the deadlines above), loaded (adaptive, and a message late within the
+    /// clean floor counts as slow, not lost: for a host whose cores are all busy) or fixed
+    /// (always the full deadline).
     #[arg(long, default_value_t = Timing::default().deadlines)]
     deadlines: protocol::Deadlines,
     /// How long the plant waits for every agent before round 0, ms.

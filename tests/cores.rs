@@ -20,7 +20,7 @@ use agent_daemon::{AgentCore, Restored};
 use env_sim::core::{Event as PlantEvent, PlantCheckpoint, PlantCore};
 use marl_core::{Agent, AgentSnapshot, Model, NetworkedSim, RunConfig, TopologySpec, WeightRule};
 use protocol::wire::{self, Window};
-use protocol::{PROTOCOL_VERSION, RunSpec, Timing};
+use protocol::{Deadlines, PROTOCOL_VERSION, RunSpec, Timing};
 use rand::{Rng, SeedableRng};
 use runtime::{Core, Input};
 
@@ -683,44 +683,54 @@ fn edge_totals(sys: &System) -> (u64, u64, u64) {
 
 /// Issue 14 on the cores: links that deliver everything, but with delays that spread over
 /// tens of milliseconds (22 containers on two cores delivered gossip that way, and lost
-/// 14 to 50 % of it to closed rounds). A burst of loss first marks every record; once the
-/// loss ends, the waits must come back to what the delays need, so the run mixes every
-/// message again. A late message is evidence of a slow link, not of a lossy one: it must
-/// not keep the record marked, nor the wait below the delays it shows.
+/// 11 to 50 % of it to closed rounds). A burst of loss first marks every record; once the
+/// loss ends, under `--deadlines loaded` the waits come back to what the delays need, so
+/// the run mixes every message again: a message late within the clean floor is evidence
+/// of a slow link, not of a lossy one.
 #[test]
-fn spread_delays_cost_no_messages_once_a_loss_burst_ends() {
-    let faults = Faults {
-        loss: 0.2,
-        jitter: Duration::from_millis(20),
-        ..Faults::default()
+fn spread_delays_cost_no_messages_once_a_loss_burst_ends_under_loaded_deadlines() {
+    let after_burst = |deadlines| {
+        let faults = Faults {
+            loss: 0.2,
+            jitter: Duration::from_millis(20),
+            ..Faults::default()
+        };
+        // Every pair every round: each record sees a message a round.
+        let cfg = RunConfig {
+            topology: TopologySpec::Full,
+            ..config(6, WeightRule::Metropolis)
+        };
+        let timing = Timing {
+            deadlines,
+            ..Timing::default()
+        };
+        let mut sys = System::with_timing(cfg, 1_000, faults, timing);
+        sys.run_until_round(200, 5_000_000);
+        let burst = edge_totals(&sys);
+        assert!(
+            burst.1 > 0 && burst.2 > 0,
+            "the burst cost messages: {burst:?}"
+        );
+        sys.faults.loss = 0.0;
+        // Settling: a record is clean again after PROBATION messages without a loss.
+        sys.run_until_round(400, 5_000_000);
+        let before = edge_totals(&sys);
+        sys.run_to_end(5_000_000);
+        let after = edge_totals(&sys);
+        let d = (after.0 - before.0, after.1 - before.1, after.2 - before.2);
+        eprintln!(
+            "{deadlines}: after the burst (rounds 400 to the end) delivered {}, missing {}, late {}; during it {burst:?}",
+            d.0, d.1, d.2
+        );
+        d
     };
-    // Every pair every round: each record sees a message a round.
-    let cfg = RunConfig {
-        topology: TopologySpec::Full,
-        ..config(6, WeightRule::Metropolis)
-    };
-    let mut sys = System::new(cfg, 1_000, faults);
-    sys.run_until_round(200, 5_000_000);
-    let burst = edge_totals(&sys);
-    assert!(
-        burst.1 > 0 && burst.2 > 0,
-        "the burst cost messages: {burst:?}"
-    );
-    sys.faults.loss = 0.0;
-    // Settling: a record is clean again after PROBATION messages without a loss.
-    sys.run_until_round(400, 5_000_000);
-    let before = edge_totals(&sys);
-    sys.run_to_end(5_000_000);
-    let after = edge_totals(&sys);
-    let (delivered, missing, late) = (after.0 - before.0, after.1 - before.1, after.2 - before.2);
-    eprintln!(
-        "after the burst (rounds 400 to the end): delivered {delivered}, missing {missing}, late {late}; during it {burst:?}"
-    );
+    // For the record: under `adaptive` (where a late message marks the record) most of
+    // them miss (2,073 delivered, 7,322 missing, 6,706 of those late when measured): every
+    // record stays marked, each wait at the p90 of what came within it, which falls.
+    after_burst(Deadlines::Adaptive);
+    let (delivered, missing, late) = after_burst(Deadlines::Loaded);
     // At most the chaos suite's 1 %: a round can still close before a message that a
-    // neighbour sent late (it finished its own previous round first). Under the rule that
-    // counted a late message as a miss, 78 % of them missed (2,073 delivered, 7,322
-    // missing, 6,706 of those late): every record stayed marked, each wait at the p90 of
-    // what had come within it, which fell with every round.
+    // neighbour sent late (it finished its own previous round first).
     assert!(delivered > 0);
     assert!(
         (missing + late) * 100 <= delivered,

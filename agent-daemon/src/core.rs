@@ -150,9 +150,9 @@ pub struct AgentCore {
     deadlines: Deadlines,
     /// Each agent's record as this agent's neighbour (indexed by id).
     records: Vec<PeerRecord>,
-    /// The last round whose gossip phase closed: a neighbour's message for it that comes
-    /// now is late, and marks the neighbour's record.
-    closed: Option<u64>,
+    /// The last round whose gossip phase closed, and when its wait began: a neighbour's
+    /// message for it that comes now is late, and goes to the neighbour's record.
+    closed: Option<(u64, Duration)>,
     /// How long readiness waits for the other agents.
     start_timeout: Duration,
     /// Checkpoint every this many rounds (≥ 1).
@@ -574,7 +574,7 @@ impl AgentCore {
     /// Ends the gossip phase: mix with what arrived for the round, then finish it.
     fn end_wait(&mut self, now: Duration, out: &mut Vec<Command>) -> Outcome {
         let wait = self.wait.take().expect("a gossip phase is in progress");
-        self.closed = Some(wait.round);
+        self.closed = Some((wait.round, wait.started));
         let heard: Vec<&GossipMsg> = wait
             .intended
             .iter()
@@ -629,7 +629,7 @@ impl AgentCore {
     /// feeds its record; whether any expected one was missing.
     fn record_edges(&mut self, wait: &GossipWait) -> bool {
         let mut timed_out = false;
-        for &(j, until) in &wait.intended {
+        for &(j, _) in &wait.intended {
             let arrived = self
                 .inbox
                 .get(&(j, wait.round))
@@ -650,7 +650,7 @@ impl AgentCore {
                     // A neighbour known gone is not a lossy link; its record is kept.
                     if self.alive.contains(&j) {
                         timed_out = true;
-                        self.records[j].missed(until.saturating_sub(wait.started));
+                        self.records[j].missed();
                     }
                 }
             }
@@ -793,7 +793,7 @@ impl AgentCore {
             Some(Reject::Stale)
         } else if msg.round < open {
             self.silent[msg.from] = None;
-            self.late(&msg);
+            self.late(now, &msg);
             return Ok(());
         } else if msg.round > self.round_now + GOSSIP_AHEAD {
             Some(Reject::Future)
@@ -820,11 +820,13 @@ impl AgentCore {
 
     /// A neighbour's gossip for a round this agent already closed: counted as late on its
     /// edge (and in its record when it is for the round just closed), never mixed.
-    fn late(&mut self, msg: &GossipMsg) {
+    fn late(&mut self, now: Duration, msg: &GossipMsg) {
         self.dirty = true;
         self.view.edges.entry(msg.from).or_default().late += 1;
-        if self.closed == Some(msg.round) {
-            self.records[msg.from].late();
+        if let Some((round, started)) = self.closed
+            && round == msg.round
+        {
+            self.records[msg.from].late(now.saturating_sub(started), FLOOR_CLEAN, self.deadlines);
         }
     }
 
@@ -1701,10 +1703,8 @@ mod tests {
         assert_eq!(rig.core.wake_at(), Some(started + tight));
         let out = rig.fire();
         assert_eq!(view(&out).missing, [2]);
-        // Its round-7 message comes 10 ms after the round began: late, never mixed. It
-        // takes round 7's miss back (round 6's stands, so the record stays marked) and
-        // counts as a delay of what was waited: one sample in six, over the p90, so the
-        // next wait is that plus the slack.
+        // Its round-7 message comes 10 ms after the round began: late, never mixed, and
+        // not a sample: the next wait is the same.
         rig.now = started + Duration::from_millis(10);
         let out = rig.gossip(2, 7);
         let v = view(&out);
@@ -1714,7 +1714,7 @@ mod tests {
         rig.step(8);
         rig.reward(8);
         rig.gossip(1, 8);
-        assert_eq!(rig.core.wake_at(), Some(started + tight + SLACK));
+        assert_eq!(rig.core.wake_at(), Some(started + tight));
         // Agent 1, clean all along, never waited on: one that delivers ends the round.
         let out = rig.gossip(2, 8);
         assert!(!rig.core.is_waiting());

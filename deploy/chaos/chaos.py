@@ -868,6 +868,18 @@ def markdown(report, clock=None, sites=None, stacks=(), compare=()):
     return "\n".join(lines)
 
 
+def write_report(a, report):
+    """Writes the markdown report of `report` with the sections and comparisons asked."""
+    def load(path):
+        with open(path) as c:
+            return json.load(c)
+    clock = load(a.with_clock) if a.with_clock else None
+    sites = load(a.with_sites) if a.with_sites else None
+    with open(a.report, "w") as f:
+        f.write(markdown(report, clock, sites, [load(x) for x in a.with_stack],
+                         [load(x) for x in a.compare]))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--project", default="netmarl")
@@ -897,7 +909,12 @@ def main():
     ap.add_argument("--compare", action="append", default=[],
                     help="the JSON report of an earlier run (e.g. explicit wiring), shown in the "
                          "comparison table only (repeatable)")
+    ap.add_argument("--render", default="",
+                    help="write --report from this JSON report of an earlier run instead of running "
+                         "the suite (with any --with-* and --compare sections)")
     a = ap.parse_args()
+    if a.render and not os.path.exists(a.render):
+        sys.exit(f"error: --render {a.render}: no such report")
     if a.with_sites and not os.path.exists(a.with_sites):
         sys.exit(f"error: --with-sites {a.with_sites}: no such report")
     if a.with_clock and not os.path.exists(a.with_clock):
@@ -905,6 +922,11 @@ def main():
     for f in a.with_stack + a.compare:
         if not os.path.exists(f):
             sys.exit(f"error: {f}: no such report")
+    if a.render:
+        with open(a.render) as f:
+            write_report(a, json.load(f))
+        log(f"report: {a.report} (from {a.render})")
+        return
     if not 0 <= a.lossy_agent < a.n:
         sys.exit(f"error: --lossy-agent {a.lossy_agent}: the stack has agents 0-{a.n - 1}")
     if os.geteuid() != 0:
@@ -935,17 +957,7 @@ def main():
     os.makedirs(os.path.dirname(os.path.abspath(a.json)), exist_ok=True)
     with open(a.json, "w") as f:
         json.dump(report, f, indent=1)
-    with open(a.report, "w") as f:
-        clock = None
-        if a.with_clock:
-            with open(a.with_clock) as c:
-                clock = json.load(c)
-        sites = None
-        if a.with_sites:
-            with open(a.with_sites) as c:
-                sites = json.load(c)
-        loaded = lambda files: [json.load(open(x)) for x in files]
-        f.write(markdown(report, clock, sites, loaded(a.with_stack), loaded(a.compare)))
+    write_report(a, report)
     log(f"report: {a.report}, {a.json}")
     if suite.failures:
         log("FAILED:\n  " + "\n  ".join(suite.failures))

@@ -417,8 +417,9 @@ pub struct PlantCore {
     records: Vec<PeerRecord>,
     /// When the wait for each agent's action ends in the open round (barrier mode).
     until: Vec<Duration>,
-    /// The last closed round (a late action for it marks its agent's record).
-    closed: Option<u64>,
+    /// The last closed round and when it began (a late action for it goes to its agent's
+    /// record).
+    closed: Option<(u64, Duration)>,
     /// Clock mode: the next tick, and when the last one fired (none after a pause).
     next_tick: Option<Duration>,
     last_tick: Option<Duration>,
@@ -668,7 +669,7 @@ impl PlantCore {
             return;
         };
         if reason == Reject::Stale {
-            self.late(&msg);
+            self.late(now, &msg);
         }
         let count = match reason {
             Reject::Stale => &mut self.rejects.stale,
@@ -727,10 +728,16 @@ impl PlantCore {
 
     /// An action for the round just closed (or an older one): late on its agent's edge,
     /// and in its record when it is for the round just closed.
-    fn late(&mut self, msg: &ActionMsg) {
+    fn late(&mut self, now: Duration, msg: &ActionMsg) {
         self.view.actions.entry(msg.agent).or_default().late += 1;
-        if self.closed == Some(msg.round) {
-            self.records[msg.agent].late();
+        if let Some((round, started)) = self.closed
+            && round == msg.round
+        {
+            self.records[msg.agent].late(
+                now.saturating_sub(started),
+                PLANT_FLOOR_CLEAN,
+                self.timing.deadlines,
+            );
         }
     }
 
@@ -773,7 +780,7 @@ impl PlantCore {
                     edge.missing += 1;
                     // An agent known gone is not a lossy link; its record is kept.
                     if self.alive.contains(&i) {
-                        rec.missed(self.until[i].saturating_sub(c.started));
+                        rec.missed();
                     }
                 }
             }
@@ -800,7 +807,7 @@ impl PlantCore {
         debug_assert_eq!(c.round, self.round, "collecting the open round");
         let waited = now.saturating_sub(c.started);
         out.push(Command::ActionWait(waited));
-        self.closed = Some(c.round);
+        self.closed = Some((c.round, c.started));
         let (actions, means, missing) = self.joint_action(&c);
         let step = self.plant.step(&self.env, &actions);
         let rbar = step.rewards.iter().sum::<f64>() / self.n as f64;

@@ -49,6 +49,11 @@ pub enum Deadlines {
     /// Follow each peer's record (`runtime::deadline`), capped by the configured deadline.
     #[default]
     Adaptive,
+    /// As `Adaptive`, and a message that comes after its round closed but within the
+    /// clean floor counts as slow, not lost (`runtime::deadline`): for a host whose cores
+    /// are all busy (N = 20 containers on two), where delays spread and retransmissions
+    /// are rare; on lossy links `Adaptive` keeps the faster pace.
+    Loaded,
     /// Always the configured deadline: every message that comes within it is used.
     Fixed,
 }
@@ -58,9 +63,10 @@ impl std::str::FromStr for Deadlines {
     fn from_str(s: &str) -> Result<Self, String> {
         match s {
             "adaptive" => Ok(Self::Adaptive),
+            "loaded" => Ok(Self::Loaded),
             "fixed" => Ok(Self::Fixed),
             other => Err(format!(
-                "deadlines must be adaptive or fixed, not {other:?}"
+                "deadlines must be adaptive, loaded or fixed, not {other:?}"
             )),
         }
     }
@@ -70,6 +76,7 @@ impl std::fmt::Display for Deadlines {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(match self {
             Self::Adaptive => "adaptive",
+            Self::Loaded => "loaded",
             Self::Fixed => "fixed",
         })
     }

@@ -20,13 +20,13 @@
 //! best-effort link never retransmits), so the wait tightens to its delays' p90 plus
 //! [`SLACK`], floored at [`FLOOR_LOSSY`] for scheduling noise.
 //!
-//! A late message (one that arrived after its round closed) was not lost: the miss its
-//! round recorded is taken back, and the message counts as a delay of at least what was
-//! waited for it (a right-censored sample; [`PeerRecord::late`] says why not its measured
-//! delay). So a link that delivers everything, only slowly or with delays that spread (a
-//! host whose cores are all busy), keeps a clean record and its waits follow its delays,
-//! while a link that drops messages is still waited for tightly. A link slower than its
-//! wait shows as late edges, never as a stall.
+//! A late message (one that arrived after its round closed) marks the record as a miss
+//! does, and is no sample ([`PeerRecord::late`] says why). Under [`Deadlines::Loaded`] one
+//! that a clean record's wait would have caught was slow, not lost: the miss its round
+//! recorded is taken back and its delay is a sample, so a link that delivers everything,
+//! only with delays that spread (a host whose cores are all busy), keeps a clean record
+//! and its waits follow its delays. A link slower than its wait shows as late edges,
+//! never as a stall.
 
 use std::collections::VecDeque;
 use std::time::Duration;
@@ -111,20 +111,11 @@ pub struct PeerRecord {
     delays: DelayWindow,
     /// Messages in time since the last miss; `None`: it never missed.
     since_miss: Option<u64>,
-    /// The latest round's miss, until the next round's outcome: taken back if its message
-    /// comes late.
-    pending: Option<Miss>,
+    /// The record's count before the latest round's miss, until the next round's
+    /// outcome: restored if that message comes late but within the clean floor.
+    pending: Option<Option<u64>>,
     /// The wait the record gives, refreshed on every change.
     p_hi: Duration,
-}
-
-/// A round that closed without the peer's message.
-#[derive(Clone, Copy, Debug)]
-struct Miss {
-    /// How long the round waited for it.
-    waited: Duration,
-    /// The record's count before the miss.
-    since_miss: Option<u64>,
 }
 
 impl PeerRecord {
@@ -138,32 +129,37 @@ impl PeerRecord {
         self.p_hi = self.delays.quantile(QUANTILE);
     }
     /// Its message came after the latest round closed without it (the round recorded a
-    /// [`missed`](Self::missed)). The miss is taken back: the link delivered. The message
-    /// counts as a delay of what was waited for it, a lower bound of its delay: over a
-    /// window with at most 10 % such samples the nearest-rank p90 is the one of the true
-    /// delays; with more it is one of the waits that were too short, and the wait rises
-    /// [`SLACK`] above it, until at most 10 % come late. The measured delay is not the sample: the waits of
-    /// the peers of a round are coupled (an agent that waited longer answers the plant
-    /// later, and the plant's next round starts later for everyone), so feeding whole late
-    /// delays back made each late message raise the next wait by the margin, until every
-    /// wait sat at its cap (measured: 20 % loss on one of 8 agents, waits of 400 ms and 3 %
-    /// of the fault-free pace). Before this rule a late message marked the record as a
-    /// miss does: on a loaded host (22 containers on two cores) every record then stayed
-    /// marked, its wait sat at the p90 of the delays that had come within it, below the
-    /// delays themselves, and 14 to 50 % of the gossip reached closed rounds.
-    pub fn late(&mut self) {
-        if let Some(miss) = self.pending.take() {
-            self.delays.push(miss.waited);
-            self.since_miss = miss.since_miss;
-            self.p_hi = self.delays.quantile(QUANTILE);
+    /// [`missed`](Self::missed)), `delay` after the round's wait began.
+    ///
+    /// Under [`Deadlines::Loaded`], within `clean_floor` (what a clean record is waited
+    /// for) it was slow, not lost: the miss is taken back and the delay is a sample. On the
+    /// N = 20 compose stack (22 containers on two cores, delays spread over tens of
+    /// milliseconds) the rule below kept every record marked, each wait at the p90 of the
+    /// delays that had come within it, below the delays themselves, and 11 to 50 % of the
+    /// gossip reached closed rounds; with this one none of that.
+    ///
+    /// Otherwise (and later than `clean_floor`) it marks the record and is no sample. On a
+    /// reliable link a dropped packet comes back as a retransmission: taking those back
+    /// kept a lossy link's record clean, and each retransmission cost the clean floor (at
+    /// N = 8, 10 and 20 % loss on one agent held the run to 42 and 35 % of its pace, against
+    /// 50 % asked). And the waits of a round's peers are coupled (an agent that waited
+    /// longer answers the plant later, and the plant's next round starts later for
+    /// everyone), so feeding whole late delays back made each late message raise the next
+    /// wait by the margin, until every wait sat at its cap (measured: 20 % loss on one of 8
+    /// agents, waits of 400 ms and 3 % of the fault-free pace).
+    pub fn late(&mut self, delay: Duration, clean_floor: Duration, mode: Deadlines) {
+        match self.pending.take() {
+            Some(before) if mode == Deadlines::Loaded && delay <= clean_floor => {
+                self.since_miss = before;
+                self.delays.push(delay);
+                self.p_hi = self.delays.quantile(QUANTILE);
+            }
+            _ => self.since_miss = Some(0),
         }
     }
-    /// A round closed without its message, after waiting `waited` for it.
-    pub fn missed(&mut self, waited: Duration) {
-        self.pending = Some(Miss {
-            waited,
-            since_miss: self.since_miss,
-        });
+    /// A round closed without its message.
+    pub fn missed(&mut self) {
+        self.pending = Some(self.since_miss);
         self.since_miss = Some(0);
     }
     /// None of its last [`PROBATION`] messages missed.
@@ -179,7 +175,7 @@ impl PeerRecord {
     pub fn wait(&self, mode: Deadlines, cap: Duration, clean_floor: Duration) -> Duration {
         match mode {
             Deadlines::Fixed => cap,
-            Deadlines::Adaptive => {
+            Deadlines::Adaptive | Deadlines::Loaded => {
                 let floor = if self.clean() {
                     clean_floor
                 } else {
@@ -227,13 +223,19 @@ mod tests {
         assert!(p.clean());
         assert_eq!(p.wait(Deadlines::Adaptive, cap, FLOOR_CLEAN), FLOOR_CLEAN);
         assert_eq!(p.wait(Deadlines::Fixed, cap, FLOOR_CLEAN), cap);
-        p.missed(FLOOR_CLEAN);
+        p.missed();
         assert!(!p.clean());
         assert_eq!(p.wait(Deadlines::Adaptive, cap, FLOOR_CLEAN), FLOOR_LOSSY);
         // Slow deliveries raise the wait, up to the cap.
         for _ in 0..10 {
             p.arrived(ms(5));
         }
+        assert_eq!(p.wait(Deadlines::Adaptive, cap, FLOOR_CLEAN), ms(5) + SLACK);
+        // Under Adaptive a late message marks the record but is not a sample, even one
+        // within the clean floor: the wait stays.
+        p.missed();
+        p.late(ms(30), FLOOR_CLEAN, Deadlines::Adaptive);
+        assert!(!p.clean());
         assert_eq!(p.wait(Deadlines::Adaptive, cap, FLOOR_CLEAN), ms(5) + SLACK);
         // PROBATION messages in time make the record clean again.
         for _ in 0..PROBATION {
@@ -243,45 +245,40 @@ mod tests {
     }
 
     #[test]
-    fn a_late_message_takes_its_miss_back_and_counts_as_what_was_waited() {
+    fn under_loaded_a_message_late_within_the_clean_floor_takes_its_miss_back_and_is_a_sample() {
         let cap = ms(400);
         let mut p = PeerRecord::default();
         for _ in 0..WINDOW {
             p.arrived(ms(1));
         }
-        // Missed, then it came: the record is as clean as before, the wait unchanged.
-        p.missed(FLOOR_CLEAN);
+        // Missed, then it came 30 ms in: slow, not lost. The record is as clean as before.
+        p.missed();
         assert!(!p.clean());
-        p.late();
+        p.late(ms(30), FLOOR_CLEAN, Deadlines::Loaded);
         assert!(p.clean());
         assert_eq!(p.wait(Deadlines::Adaptive, cap, FLOOR_CLEAN), FLOOR_CLEAN);
-        // A late message with no miss of the latest round to take back changes nothing.
+        // A late message with no miss of its round to take back (its sender was not
+        // expected when the round closed) marks the record, as under Adaptive.
         p.arrived(ms(1));
-        p.late();
-        assert!(p.clean());
-        // Delays that spread to 20 ms, then a real loss (its message never comes): a
-        // lossy record. While at most 10 % come late the wait is the p90 of the delays.
-        for i in 0..WINDOW as u64 {
-            p.arrived(ms(1 + i % 20));
+        p.late(ms(30), FLOOR_CLEAN, Deadlines::Loaded);
+        assert!(!p.clean());
+        // Missed, then it came 200 ms in (a retransmission): it stays a miss, no sample.
+        p.missed();
+        p.late(ms(200), FLOOR_CLEAN, Deadlines::Loaded);
+        assert!(!p.clean());
+        assert_eq!(p.wait(Deadlines::Adaptive, cap, FLOOR_CLEAN), ms(1) + SLACK);
+        // A marked record whose late messages come within the clean floor: the wait
+        // follows them up to their p90, and they take no miss back but their own, so
+        // PROBATION messages after the real one it is clean.
+        for _ in 0..WINDOW {
+            p.missed();
+            p.late(ms(20), FLOOR_CLEAN, Deadlines::Loaded);
         }
-        p.missed(FLOOR_CLEAN);
         assert!(!p.clean());
         assert_eq!(
             p.wait(Deadlines::Adaptive, cap, FLOOR_CLEAN),
-            ms(18) + SLACK
+            ms(20) + SLACK
         );
-        // Every message late at that wait: the wait never falls, and rises past the
-        // delays the window holds, a SLACK at a time.
-        let mut wait = p.wait(Deadlines::Adaptive, cap, FLOOR_CLEAN);
-        for _ in 0..WINDOW {
-            p.missed(wait);
-            p.late();
-            let next = p.wait(Deadlines::Adaptive, cap, FLOOR_CLEAN);
-            assert!(next >= wait && next <= wait + SLACK, "{wait:?} -> {next:?}");
-            wait = next;
-        }
-        assert!(wait > ms(20) + SLACK, "{wait:?}");
-        // The late ones took their misses back: PROBATION after the loss, it is clean.
         for _ in 0..PROBATION {
             p.arrived(ms(1));
         }
