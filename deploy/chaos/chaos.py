@@ -77,6 +77,11 @@ class Stack:
                 return f"{mode} discovery (every role dials the plant only)"
         return "explicit wiring (agent i dials the plant and every j > i)"
 
+    def deadlines(self):
+        """The run spec's waits, from the plant's command line (adaptive unless given)."""
+        args = json.loads(sh("docker", "inspect", "-f", "{{json .Args}}", self.container("plant")))
+        return args[args.index("--deadlines") + 1] if "--deadlines" in args else "adaptive"
+
     def pid(self, service):
         return sh("docker", "inspect", "-f", "{{.State.Pid}}", self.container(service))
 
@@ -802,7 +807,8 @@ def comparison(reports):
 
 
 def label(report):
-    return f"N = {report['n']}, {report.get('wiring', 'explicit wiring')}, {report['date']}"
+    waits = f", --deadlines {report['deadlines']}" if "deadlines" in report else ""
+    return f"N = {report['n']}, {report.get('wiring', 'explicit wiring')}{waits}, {report['date']}"
 
 
 def markdown(report, clock=None, sites=None, stacks=(), compare=()):
@@ -813,7 +819,8 @@ def markdown(report, clock=None, sites=None, stacks=(), compare=()):
              f"hold {report['hold_s']} s per fault"
              f"{', plant clock ' + str(report['clock_ms']) + ' ms' if report.get('clock_ms') else ', barrier rounds'}. "
              f"Machine: {report['machine']}.", "",
-             f"Wiring: {report.get('wiring', 'explicit wiring')}.", "",
+             f"Wiring: {report.get('wiring', 'explicit wiring')}"
+             f"{'; waits: --deadlines ' + report['deadlines'] if 'deadlines' in report else ''}.", "",
              f"Result: **{'all checks passed' if not report['failures'] else str(len(report['failures'])) + ' check(s) failed'}**.", ""]
     if stacks or compare:
         lines += ["Every stack of this report, and the runs compared with it, side by side "
@@ -940,7 +947,7 @@ def main():
               "clock_ms": a.clock_ms,
               "project": a.project, "topology": a.topology, "checkpoint_every": a.checkpoint_every,
               "hold_s": a.hold, "machine": f"{os.cpu_count()} cores, {os.uname().release}",
-              "wiring": stack.wiring(), "rows": suite.rows}
+              "wiring": stack.wiring(), "deadlines": stack.deadlines(), "rows": suite.rows}
     row_rewards(suite, a)
     try:
         p = stack.plant_state()
