@@ -537,6 +537,7 @@ class Suite:
     def _kill_cycles(self, x, svc, lost, rejoin):
         self._torn = 0
         self._lost_upper = []
+        self._steps_lost = []
         for cycle in range(self.cycles):
             # SIGKILL the agent process itself (host pid of init's child): immediate, unlike
             # `docker kill`, whose latency would let the run go on and blur rounds lost.
@@ -575,6 +576,11 @@ class Suite:
             # the checkpoint it came back from (the plant's round, read after the kill,
             # is an upper bound: the run goes on meanwhile).
             lost.append(max(0, before["round"] - restored_round))
+            # Learning steps lost: its steps before the kill minus those of the checkpoint
+            # it came back from. Rounds lost counts, besides, the rounds it was down for
+            # when a kill lands right after a rejoin, before its first checkpoint in the
+            # rounds it jumped to (CI once measured 165 rounds, 1 step, lost that way).
+            self._steps_lost.append(max(0, before["steps"] - st["restored"][1]))
             self._lost_upper.append(max(0, plant_at_kill - restored_round))
             rejoin.append(p["round"] - plant_at_kill)
             if st.get("restored_from_previous"):
@@ -586,6 +592,9 @@ class Suite:
         row["rounds_lost_max"] = max(lost) if lost else None
         row["rounds_lost_mean"] = round(statistics.mean(lost), 1) if lost else None
         row["rounds_lost_upper_bound_max"] = max(self._lost_upper) if self._lost_upper else None
+        steps = self._steps_lost
+        row["steps_lost_max"] = max(steps) if steps else None
+        row["steps_lost_mean"] = round(statistics.mean(steps), 1) if steps else None
         row["rounds_to_rejoin_max"] = max(rejoin) if rejoin else None
         row["torn_checkpoints"] = torn
         after = self.phase(self.hold / 2)
@@ -597,8 +606,9 @@ class Suite:
         # than 2 intervals (the previous bound of 1 interval held only while the disk kept
         # up: CI once measured 35 rounds lost at interval 20 under write load). The plant
         # may be one round ahead of the agent's last action when the kill lands.
-        self.check(row, "rounds lost < 2 checkpoint intervals", lost and max(lost) <= 2 * self.ckpt + 1,
-                   f"max {row['rounds_lost_max']}, mean {row['rounds_lost_mean']} (interval {self.ckpt})")
+        self.check(row, "learning steps lost < 2 checkpoint intervals", steps and max(steps) <= 2 * self.ckpt + 1,
+                   f"max {row['steps_lost_max']}, mean {row['steps_lost_mean']} (interval {self.ckpt}; "
+                   f"rounds lost max {row['rounds_lost_max']}, mean {row['rounds_lost_mean']})")
         self.check(row, "0 torn checkpoints", torn == 0, f"{torn}")
 
     def plant_restart(self, row):
@@ -866,7 +876,7 @@ def markdown(report, clock=None, sites=None, stacks=(), compare=()):
               "- disagreement: `sqrt(1/N Σ ||w_i − w̄||²)` from every agent's `/state`; the plateau is the median of the pre-fault phase; recovery is the first time the median of 5 consecutive samples after the heal is within 1.5× max(plateau, 1e-9), in plant rounds (on the full graph the critics of one round agree to rounding error; the measured plateau is set by the agents being read at slightly different rounds, and the floor keeps float noise out of the check).",
               "- detection: time from the iptables cut until agent A's liveliness no longer shows B.",
               "- third-party traffic: increase of agent 2's `mixed_from` counters for agents 0 and 1 against its rounds over the cut.",
-              "- kill: SIGKILL of the agent's process (host pid), the container stops with it, then `docker start`; rounds lost = the agent's round read just before the SIGKILL − the checkpoint round it restored (upper bound: the plant's round read just after the kill); rejoin = plant rounds from the kill until the agent acts in the current round again; torn = a restart without a usable latest checkpoint.",
+              "- kill: SIGKILL of the agent's process (host pid), the container stops with it, then `docker start`; rounds lost = the agent's round read just before the SIGKILL − the checkpoint round it restored (upper bound: the plant's round read just after the kill); learning steps lost (the checked figure) = its learning steps before the SIGKILL − those of that checkpoint (rounds lost also counts the rounds it was down for when a kill lands right after a rejoin); rejoin = plant rounds from the kill until the agent acts in the current round again; torn = a restart without a usable latest checkpoint.",
               "- pause: `docker pause` / `unpause`; longest gap between plant round increments; late gossip (after its round closed) dropped by the other agents.",
               "- loss: iptables `statistic --mode random` in the agent's namespace, on INPUT and OUTPUT (every link, or only the link to the plant), the status HTTP port exempt; edges missing / late / delivered: increase over the fault of the sum of every agent's per-neighbour gossip counters (`edges`), actions missing / late: the plant's per-agent counters (`actions`); a late message is counted missing too.",
               "- every fault: the progress check is rounds/s during >= 50 % of before for the cuts, the pause and the restarts, and for the loss rows 50 % (10 %, 20 %, agent <-> plant) and 30 % (40 %), set 12 to 36 points under the figures measured; reward vs fault-free: the plant's running averaged reward at the end of the row against the simulator's over the same rounds (held to the tolerance for the loss and clock rows).",
