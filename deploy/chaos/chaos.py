@@ -466,7 +466,11 @@ class Suite:
     # as a share of before, two suite runs: 10 %: 78 %, 63 %; 20 %: 68 %, 62 %; 40 %: 66 %,
     # 93 %; agent <-> plant 20 %: 71 %, 68 %. Asserted: 50 % (the figure at 20 %
     # loss, 12 points under the lowest run), 50 % at 10 % (13 under), 30 % at 40 % (the
-    # issue's figure, 36 under) and 50 % on the plant link (18 under).
+    # issue's figure, 36 under) and 50 % on the plant link (18 under). On gossip discovery
+    # (2026-12-22) 20 % gave 71 % by hand, 48 % in a clean-clone CI run (a fault-free pace
+    # of 181 rounds/s before it, against 120 in the first) and 61 % in a rerun: the pace
+    # under loss stays near 86-114 rounds/s while the fault-free one varies 129-245, so
+    # this check is marginal on a fast host; left at the figure, not lowered.
     def _lossy(self, row, p, peer=None, min_ratio=0.5):
         node = self.lossy_agent
         row["loss_probability"] = p
