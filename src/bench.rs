@@ -12,7 +12,7 @@
 //! agent process's own peak (`VmHWM`). Bytes: every agent counts the gossip payload bytes
 //! it sends.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
@@ -226,33 +226,31 @@ async fn zenoh_floor(port: u16, pings: usize) -> Result<(f64, f64)> {
     Ok((p50, p99))
 }
 
-fn processes_run(n: usize, rounds: u64, l: &Layout, dir: &std::path::Path) -> Result<Row> {
+/// `netmarl agent --id i` of a multi-process benchmark run, its final state on
+/// `agent<i>.out` and its log on `agent<i>.log` in `dir`.
+fn spawn_agent(exe: &Path, l: &Layout, i: usize, dir: &Path) -> Result<std::process::Child> {
+    let out = |name: &str| std::fs::File::create(dir.join(name));
+    let mut c = std::process::Command::new(exe);
+    c.args(["agent", "--id", &i.to_string(), "--run", "bench"])
+        .args(["--listen", &l.agent_listen[i]]);
+    for e in &l.agent_connect[i] {
+        c.args(["--connect", e]);
+    }
+    c.args(l.mode_flags())
+        .arg("--data-dir")
+        .arg(dir)
+        .stdout(out(&format!("agent{i}.out"))?)
+        .stderr(out(&format!("agent{i}.log"))?);
+    Ok(c.spawn()?)
+}
+
+fn processes_run(n: usize, rounds: u64, l: &Layout, dir: &Path) -> Result<Row> {
     let exe = std::env::current_exe()?;
     let lane = if l.lossy_lane { "on" } else { "off" };
     let out = |name: &str| std::fs::File::create(dir.join(name));
-    let mut agents = Vec::new();
-    for i in 0..n {
-        let mut c = std::process::Command::new(&exe);
-        c.args([
-            "agent",
-            "--id",
-            &i.to_string(),
-            "--run",
-            "bench",
-            "--listen",
-            &l.agent_listen[i],
-        ]);
-        for e in &l.agent_connect[i] {
-            c.args(["--connect", e]);
-        }
-        c.args(["--lossy-lane", lane]);
-        c.args(["--discovery", crate::args::discovery_flag(l.discovery)]);
-        c.arg("--data-dir")
-            .arg(dir)
-            .stdout(out(&format!("agent{i}.out"))?)
-            .stderr(out(&format!("agent{i}.log"))?);
-        agents.push(c.spawn()?);
-    }
+    let mut agents = (0..n)
+        .map(|i| spawn_agent(&exe, l, i, dir))
+        .collect::<Result<Vec<_>>>()?;
     let status = std::process::Command::new(&exe)
         .args([
             "plant",
@@ -266,11 +264,8 @@ fn processes_run(n: usize, rounds: u64, l: &Layout, dir: &std::path::Path) -> Re
             "120000",
             "--listen",
             &l.plant_listen,
-            "--lossy-lane",
-            lane,
-            "--discovery",
-            crate::args::discovery_flag(l.discovery),
         ])
+        .args(l.mode_flags())
         .arg("--data-dir")
         .arg(dir)
         .stdout(out("plant.out")?)

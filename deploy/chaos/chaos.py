@@ -69,18 +69,21 @@ class Stack:
             raise RuntimeError(f"no container for service {service} in project {self.project}")
         return out.splitlines()[0]
 
+    def flag(self, service, name, default):
+        """The value of `name` on a service's command line (`default` when not given)."""
+        args = json.loads(sh("docker", "inspect", "-f", "{{json .Args}}", self.container(service)))
+        return args[args.index(name) + 1] if name in args else default
+
     def wiring(self):
         """How agent 0's container finds its peers, from its command line."""
-        args = sh("docker", "inspect", "-f", "{{json .Args}}", self.container("agent-0"))
-        for mode in ("gossip", "multicast"):
-            if f'"--discovery","{mode}"' in args.replace(" ", ""):
-                return f"{mode} discovery (every role dials the plant only)"
+        mode = self.flag("agent-0", "--discovery", "gossip")  # the roles' default
+        if mode in ("gossip", "multicast"):
+            return f"{mode} discovery (every role dials the plant only)"
         return "explicit wiring (agent i dials the plant and every j > i)"
 
     def deadlines(self):
         """The run spec's waits, from the plant's command line (adaptive unless given)."""
-        args = json.loads(sh("docker", "inspect", "-f", "{{json .Args}}", self.container("plant")))
-        return args[args.index("--deadlines") + 1] if "--deadlines" in args else "adaptive"
+        return self.flag("plant", "--deadlines", "adaptive")
 
     def pid(self, service):
         return sh("docker", "inspect", "-f", "{{.State.Pid}}", self.container(service))

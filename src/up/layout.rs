@@ -93,6 +93,15 @@ impl Layout {
         self
     }
 
+    /// `--lossy-lane` and `--discovery` as the layout has them, for every role started from
+    /// it (explicit: an inherited NETMARL_LOSSY_LANE or NETMARL_DISCOVERY must not differ
+    /// between the roles).
+    pub fn mode_flags(&self) -> [&'static str; 4] {
+        let lane = if self.lossy_lane { "on" } else { "off" };
+        let discovery = crate::args::discovery_flag(self.discovery);
+        ["--lossy-lane", lane, "--discovery", discovery]
+    }
+
     /// The number of agents.
     pub fn n(&self) -> usize {
         self.agent_listen.len()

@@ -52,13 +52,6 @@ pub fn up_processes(
     })
 }
 
-/// `--lossy-lane` as the layout has it (explicit: an inherited NETMARL_LOSSY_LANE must
-/// not differ between `up` and its roles).
-fn lane_flag(c: &mut Command, l: &Layout) {
-    c.args(["--lossy-lane", if l.lossy_lane { "on" } else { "off" }]);
-    c.args(["--discovery", crate::args::discovery_flag(l.discovery)]);
-}
-
 /// `netmarl plant` with `up`'s spec flags; its stdout (the final state) is read by `up`.
 fn plant_command(exe: &Path, args: &UpArgs, l: &Layout) -> Command {
     let mut c = Command::new(exe);
@@ -76,7 +69,7 @@ fn plant_command(exe: &Path, args: &UpArgs, l: &Layout) -> Command {
     if let Some(f) = l.config(Role::Plant) {
         c.arg("--zenoh-config").arg(f);
     }
-    lane_flag(&mut c, l);
+    c.args(l.mode_flags());
     c.stdout(Stdio::piped());
     c
 }
@@ -93,7 +86,7 @@ fn agent_command(exe: &Path, args: &UpArgs, spec: &RunSpec, l: &Layout, i: usize
     if let Some(f) = l.config(Role::Agent(i)) {
         c.arg("--zenoh-config").arg(f);
     }
-    lane_flag(&mut c, l);
+    c.args(l.mode_flags());
     if args.fresh {
         c.arg("--fresh");
     }
@@ -120,7 +113,7 @@ fn dashboard_command(
     if let Some(f) = l.config(Role::Dashboard) {
         c.arg("--zenoh-config").arg(f);
     }
-    lane_flag(&mut c, l);
+    c.args(l.mode_flags());
     c.arg("--db").arg(super::dashboard_db(args));
     if args.fresh {
         c.arg("--fresh");
